@@ -1,0 +1,105 @@
+"""User-facing validation errors.
+
+Every invalid input is reported as a :class:`FemsegError` that names the offending field (a dotted
+key path for scene files, e.g. ``mixture.sizes``) and the allowed range, so that a user never sees
+a PETSc or UFL traceback for a bad parameter. The CLI prints ``str(error)`` and exits with status 2.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable, Sequence
+from typing import Any
+
+
+class FemsegError(ValueError):
+    """Invalid input or a run that cannot proceed, with the field and allowed range named.
+
+    Attributes:
+        field: dotted name of the offending input (``"D"``, ``"mixture.a_min"``, ...).
+        allowed: human-readable description of what would have been accepted.
+    """
+
+    def __init__(self, field: str, message: str, allowed: str | None = None) -> None:
+        self.field = field
+        self.allowed = allowed
+        text = f"{field}: {message}"
+        if allowed:
+            text += f" (allowed: {allowed})"
+        super().__init__(text)
+
+
+def _fmt(value: float) -> str:
+    return f"{value:g}"
+
+
+def require_finite(field: str, value: Any) -> float:
+    """Return ``float(value)``; raise if it is not a finite real number."""
+    try:
+        x = float(value)
+    except (TypeError, ValueError):
+        raise FemsegError(field, f"expected a number, got {value!r}", "a finite real number") from None
+    if not math.isfinite(x):
+        raise FemsegError(field, f"got {value!r}", "a finite real number")
+    return x
+
+
+def require_range(
+    field: str,
+    value: Any,
+    lo: float | None = None,
+    hi: float | None = None,
+    *,
+    lo_open: bool = False,
+    hi_open: bool = False,
+    units: str = "",
+) -> float:
+    """Return ``float(value)`` if it is finite and inside the interval, else raise.
+
+    Args:
+        field: name reported in the error.
+        value: the value to check.
+        lo, hi: bounds (``None`` for unbounded).
+        lo_open, hi_open: exclude the bound itself.
+        units: appended to the allowed-range text, e.g. ``"mm^2/s"``.
+    """
+    x = require_finite(field, value)
+    left = "(" if lo_open or lo is None else "["
+    right = ")" if hi_open or hi is None else "]"
+    interval = f"{left}{'-inf' if lo is None else _fmt(lo)}, {'inf' if hi is None else _fmt(hi)}{right}"
+    if units:
+        interval += f" {units}"
+    if lo is not None and (x < lo or (lo_open and x == lo)):
+        raise FemsegError(field, f"got {x:g}", interval)
+    if hi is not None and (x > hi or (hi_open and x == hi)):
+        raise FemsegError(field, f"got {x:g}", interval)
+    return x
+
+
+def require_positive(field: str, value: Any, *, units: str = "") -> float:
+    """Return ``float(value)`` if it is finite and strictly positive."""
+    return require_range(field, value, 0.0, None, lo_open=True, units=units)
+
+
+def require_choice(field: str, value: Any, choices: Iterable[str]) -> str:
+    """Return ``value`` if it is one of ``choices`` (strings), else raise listing them."""
+    options = list(choices)
+    if not isinstance(value, str) or value not in options:
+        raise FemsegError(field, f"unknown value {value!r}", "one of " + ", ".join(options))
+    return value
+
+
+def require_int(field: str, value: Any, lo: int | None = None, hi: int | None = None) -> int:
+    """Return ``value`` as an int if it is an integer inside ``[lo, hi]``."""
+    if isinstance(value, bool) or not isinstance(value, int | float) or int(value) != value:
+        raise FemsegError(field, f"expected an integer, got {value!r}", "an integer")
+    require_range(field, value, lo, hi)
+    return int(value)
+
+
+def require_finite_array(field: str, values: Sequence[Any]) -> list[float]:
+    """Return the values as floats; raise naming ``field[k]`` for the first non-finite entry."""
+    out = []
+    for k, v in enumerate(values):
+        out.append(require_finite(f"{field}[{k}]", v))
+    return out

@@ -1,0 +1,291 @@
+"""n-species advection–diffusion–segregation system with one compiled form (eqs. 2.6, 3.4, 5.1).
+
+All species share one linear step form (:func:`femseg.forms.transport.species_step_form`). The
+species-dependent data — the lagged percolation speed w_p,i = gamma_dot sum_j S_ij c_j (eq. 2.5 /
+3.6), the previous levels, inflow, Dirichlet and source values — live in NumPy arrays of shape
+``(n_local_dofs, n_species)`` and are copied into the form's coefficient Functions before each
+assembly. The nonlinearity (w_p depends on all c_j) is resolved by Picard iteration on the lagged
+w_p; since S is antisymmetric, sum_i w_p,i c_i = 0 at convergence and sum_i c_i = 1 is preserved
+(its drift is measured, not imposed). All n species are solved (none is eliminated through
+sum c = 1), which treats species symmetrically and makes the drift an independent check.
+"""
+
+from __future__ import annotations
+
+import dolfinx_solver  # noqa: F401  (must precede dolfinx)
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+import ufl
+from dolfinx import fem
+from mpi4py import MPI
+
+from femseg.errors import FemsegError
+from femseg.forms.transport import SpeciesData, TransportTerms, species_step_form
+from femseg.linear import LinearSolver
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class PicardOptions:
+    """Picard iteration on the lagged percolation velocity.
+
+    Attributes:
+        tol: stop when max_i,node |c_i^(k+1) - c_i^(k)| < tol.
+        max_iterations: raise :class:`FemsegError` beyond this.
+        relaxation: under-relaxation factor omega in (0, 1] (1 = plain Picard).
+    """
+
+    tol: float = 1e-9
+    max_iterations: int = 50
+    relaxation: float = 1.0
+
+
+class SpeciesSystem:
+    """The coupled species equations on one function space.
+
+    Args:
+        V: scalar P_k space for each concentration.
+        terms: species-independent transport terms (velocity, normal, D, measures, ...).
+        segregation: antisymmetric (n, n) matrix of segregation coefficients in the units of the
+            scene's equation (e.g. kappa_ij for the dimensionless chute, eq. 2.14).
+        scheme: ``"steady"``, ``"euler"``, ``"cn"`` or ``"bdf2"``.
+        dt: step Constant (time, or x~ when marching); required unless steady.
+        mass, mass_old: mass-weight Functions (x~ marching uses u~ at the new/old station).
+        dirichlet_dofs: local dofs with Dirichlet values (``self.dirichlet`` array), or None.
+        with_inflow: create the c_in data Function (``self.inflow`` array) for inflow facets.
+        source_space: space of the volumetric source (``self.source`` array), or None.
+        picard: Picard options.
+        petsc_options: merged into the default KSP options.
+        quadrature_degree: explicit quadrature degree for every integral.
+    """
+
+    def __init__(
+        self,
+        V: fem.FunctionSpace,
+        terms: TransportTerms,
+        *,
+        segregation: np.ndarray,
+        scheme: str = "steady",
+        dt: fem.Constant | None = None,
+        mass: fem.Function | None = None,
+        mass_old: fem.Function | None = None,
+        dirichlet_dofs: np.ndarray | None = None,
+        with_inflow: bool = False,
+        source_space: fem.FunctionSpace | None = None,
+        picard: PicardOptions = PicardOptions(),
+        petsc_options: dict | None = None,
+        quadrature_degree: int = 4,
+        prefix: str = "species",
+    ) -> None:
+        S = np.asarray(segregation, dtype=float)
+        if S.ndim != 2 or S.shape[0] != S.shape[1]:
+            raise FemsegError("segregation", f"expected a square matrix, got shape {S.shape}")
+        if not np.allclose(S, -S.T, atol=1e-14 * max(1.0, np.abs(S).max())):
+            raise FemsegError("segregation", "matrix is not antisymmetric", "S_ij = -S_ji")
+        self.V = V
+        self.comm = V.mesh.comm
+        self.n = S.shape[0]
+        self.S = S
+        self.scheme = scheme
+        self.dt = dt
+        self.picard = picard
+        self._petsc_options = petsc_options
+        self._prefix = prefix
+        metadata = {"quadrature_degree": quadrature_degree}
+        self.terms = _with_metadata(terms, metadata)
+        self.mass, self.mass_old = mass, mass_old
+
+        ndofs = V.dofmap.index_map.size_local + V.dofmap.index_map.num_ghosts
+        self.n_local = ndofs
+        self.n_owned = V.dofmap.index_map.size_local
+        zeros = np.zeros((ndofs, self.n))
+        self.C = zeros.copy()
+        self.C_old = zeros.copy()
+        self.C_older = zeros.copy()
+
+        self.c = fem.Function(V, name="c")
+        self.data = SpeciesData(
+            seg=fem.Function(V, name="seg_sum"),
+            c_old=fem.Function(V, name="c_old"),
+            seg_old=fem.Function(V, name="seg_sum_old") if scheme == "cn" else None,
+            c_older=fem.Function(V, name="c_older") if scheme == "bdf2" else None,
+            c_in=fem.Function(V, name="c_in") if with_inflow else None,
+            source=fem.Function(source_space, name="f") if source_space is not None else None,
+        )
+        self.inflow = zeros.copy() if with_inflow else None
+        self.source = None
+        if source_space is not None:
+            m = source_space.dofmap.index_map
+            self.source = np.zeros((m.size_local + m.num_ghosts, self.n))
+        self.bcs: list[fem.DirichletBC] = []
+        self.dirichlet = None
+        if dirichlet_dofs is not None:
+            self._c_dirichlet = fem.Function(V, name="c_D")
+            self.bcs = [fem.dirichletbc(self._c_dirichlet, np.asarray(dirichlet_dofs, np.int32))]
+            self.dirichlet = zeros.copy()
+        self._solvers: dict[str, LinearSolver] = {}
+        self.iterations: list[int] = []
+        self.linear_iterations = 0
+
+    # -- assembly -------------------------------------------------------------------------------
+    def _solver(self, scheme: str) -> LinearSolver:
+        if scheme not in self._solvers:
+            a, L = species_step_form(
+                self.V, self.terms, self.data, scheme=scheme, dt=self.dt,
+                mass=self.mass, mass_old=self.mass_old,
+            )
+            self._solvers[scheme] = LinearSolver(
+                a, L, bcs=self.bcs, petsc_options=self._petsc_options,
+                prefix=f"{self._prefix}_{scheme}",
+            )
+        return self._solvers[scheme]
+
+    def segregation_sum(self, C: np.ndarray) -> np.ndarray:
+        """s_i = sum_j S_ij c_j at every dof (w_p,i = gamma_dot s_i, eq. 2.5/3.6); shape (ndofs, n)."""
+        return C @ self.S.T
+
+    def _load_species(self, i: int, W: np.ndarray, W_old: np.ndarray | None) -> None:
+        d = self.data
+        d.seg.x.array[:] = W[:, i]
+        d.c_old.x.array[:] = self.C_old[:, i]
+        if d.seg_old is not None:
+            d.seg_old.x.array[:] = W_old[:, i]
+        if d.c_older is not None:
+            d.c_older.x.array[:] = self.C_older[:, i]
+        if d.c_in is not None:
+            d.c_in.x.array[:] = self.inflow[:, i]
+        if d.source is not None:
+            d.source.x.array[:] = self.source[:, i]
+        if self.dirichlet is not None:
+            self._c_dirichlet.x.array[:] = self.dirichlet[:, i]
+
+    # -- solution ---------------------------------------------------------------------------------
+    def solve(self, *, scheme: str | None = None, guess: np.ndarray | None = None) -> int:
+        """Solve one step (or the steady problem) by Picard iteration; store it in ``self.C``.
+
+        Args:
+            scheme: override the system's scheme for this step (e.g. ``"euler"`` to start BDF2).
+            guess: initial iterate (default: ``self.C_old`` for stepping, ``self.C`` if steady).
+
+        Returns:
+            The number of Picard iterations.
+
+        Raises:
+            FemsegError: if Picard does not converge or a concentration becomes non-finite.
+        """
+        scheme = scheme or self.scheme
+        solver = self._solver(scheme)
+        C_iter = (self.C if scheme == "steady" else self.C_old) if guess is None else guess
+        C_iter = C_iter.copy()
+        W_old = self.segregation_sum(self.C_old) if scheme == "cn" else None
+        opts = self.picard
+        C_new = np.empty_like(C_iter)
+        change = np.inf
+        for k in range(1, opts.max_iterations + 1):
+            W = self.segregation_sum(C_iter)
+            for i in range(self.n):
+                self._load_species(i, W, W_old)
+                self.linear_iterations += solver.solve(self.c)
+                C_new[:, i] = self.c.x.array
+            local = np.max(np.abs(C_new[: self.n_owned] - C_iter[: self.n_owned]), initial=0.0)
+            change = self.comm.allreduce(local, op=MPI.MAX)
+            if not np.isfinite(change):
+                raise FemsegError(
+                    "numerics", "concentration became non-finite (NaN/inf) during the solve",
+                    "a finer mesh or smaller step for this Peclet number",
+                )
+            w = opts.relaxation
+            C_iter = C_new.copy() if w == 1.0 else w * C_new + (1.0 - w) * C_iter
+            if change < opts.tol:
+                break
+        else:
+            raise FemsegError(
+                "numerics.picard",
+                f"Picard iteration did not converge in {opts.max_iterations} iterations "
+                f"(last max change {change:.3e}, tolerance {opts.tol:g})",
+                "a smaller step, under-relaxation < 1, or more iterations",
+            )
+        self.C = C_iter
+        self.iterations.append(k)
+        return k
+
+    def advance(self) -> None:
+        """Shift levels after an accepted step: C_older <- C_old <- C."""
+        self.C_older[:] = self.C_old
+        self.C_old[:] = self.C
+
+    def set_state(self, C: np.ndarray) -> None:
+        """Set all levels (current, old, older) to ``C`` (initial condition)."""
+        self.C[:] = C
+        self.C_old[:] = C
+        self.C_older[:] = C
+
+    def interpolate_state(self, fn: Callable[[np.ndarray], np.ndarray]) -> np.ndarray:
+        """Evaluate ``fn(x) -> (n, npoints)`` at the dofs of ``V``; returns ``(ndofs, n)``."""
+        x = self.V.tabulate_dof_coordinates()
+        values = np.asarray(fn(x.T), dtype=float)
+        return np.ascontiguousarray(values.T.reshape(x.shape[0], self.n))
+
+    # -- diagnostics ----------------------------------------------------------------------------
+    def species_function(self, i: int, *, name: str | None = None, C: np.ndarray | None = None):
+        """A new Function holding species ``i`` of ``C`` (default the current state)."""
+        f = fem.Function(self.V, name=name or f"c{i}")
+        f.x.array[:] = (self.C if C is None else C)[:, i]
+        return f
+
+    def sum_drift(self, C: np.ndarray | None = None) -> float:
+        """max |sum_i c_i - 1| over owned dofs (global)."""
+        C = self.C if C is None else C
+        local = np.max(np.abs(C[: self.n_owned].sum(axis=1) - 1.0), initial=0.0)
+        return self.comm.allreduce(local, op=MPI.MAX)
+
+    def bounds(self, C: np.ndarray | None = None) -> tuple[float, float]:
+        """Global (min, max) concentration over all species."""
+        C = self.C if C is None else C
+        own = C[: self.n_owned]
+        lo = self.comm.allreduce(own.min(initial=np.inf), op=MPI.MIN)
+        hi = self.comm.allreduce(own.max(initial=-np.inf), op=MPI.MAX)
+        return lo, hi
+
+
+def _with_metadata(terms: TransportTerms, metadata: dict) -> TransportTerms:
+    """Return ``terms`` with its dx/ds measures carrying explicit quadrature metadata."""
+    from dataclasses import replace
+
+    return replace(terms, dx=terms.dx(metadata=metadata), ds=terms.ds(metadata=metadata))
+
+
+class SpeciesIntegrals:
+    """Per-species integrals for budgets: mass int m c dx and boundary fluxes int (u.n) c ds.
+
+    Each integral is one compiled scalar form over a shared Function; species values are copied in.
+    """
+
+    def __init__(self, system: SpeciesSystem, *, facets: dict[str, tuple[int, ...]],
+                 mass: ufl.core.expr.Expr | None = None) -> None:
+        self.system = system
+        terms = system.terms
+        self._c = fem.Function(system.V)
+        n = ufl.FacetNormal(system.V.mesh)
+        un = ufl.dot(terms.velocity, n)
+        m = 1.0 if mass is None else mass
+        self._mass = fem.form(m * self._c * terms.dx)
+        self._flux = {
+            name: fem.form(sum(un * self._c * terms.ds(t) for t in tags))
+            for name, tags in facets.items()
+        }
+
+    def _assemble(self, form, values: np.ndarray) -> float:
+        self._c.x.array[:] = values
+        local = fem.assemble_scalar(form)
+        return self.system.comm.allreduce(local, op=MPI.SUM)
+
+    def mass(self, C: np.ndarray) -> np.ndarray:
+        """int m c_i dx for every species."""
+        return np.array([self._assemble(self._mass, C[:, i]) for i in range(C.shape[1])])
+
+    def flux(self, name: str, C: np.ndarray) -> np.ndarray:
+        """Outward advective flux int (u.n) c_i ds through facet group ``name`` for every species."""
+        return np.array([self._assemble(self._flux[name], C[:, i]) for i in range(C.shape[1])])

@@ -1,0 +1,266 @@
+"""UFL weak forms of the advection–diffusion–segregation equation for one species.
+
+The strong form solved for each species i is (eqs. 1.1, 3.1, 5.1 of the seed, written for a moving
+mesh in ALE form)
+
+    d(m c)/dt|_mesh + div(b c) - u_m . grad(c) - div(K grad c) = f,
+    b = u + chi * w_p * n_hat,
+
+with
+    u      material (bulk) velocity,
+    u_m    mesh velocity (zero on fixed meshes),
+    w_p    the species' percolation (segregation) speed along the unit normal n_hat, eq. (3.6),
+           w_p,i = gamma_dot * s_i with s_i = sum_j S_ij c_j, the *segregation sum* (a P1 Function
+           lagged in a Picard iteration, so each solve is linear). Keeping gamma_dot as a separate
+           factor makes sum_i w_p,i c_i = gamma_dot sum_ij S_ij c_i c_j = 0 hold pointwise,
+    chi    indicator of the flowing layer (1 in the layer, 0 in the bed): segregation acts only there,
+    K      D I (isotropic) or D n_hat n_hat^T (normal-only diffusion, eq. 2.13 -> 2.14),
+    m      a mass weight: 1 for time stepping; u~(z) when marching in x~ (x~ is time-like, eq. 2.14).
+
+The weak form is conservative: the flux b c - K grad c is integrated by parts, so the natural
+boundary condition is zero total (segregation + diffusion) flux at free surfaces, walls and the
+layer bottom (eq. 2.15). Boundary parts can be declared advective *outflow* (flux (u.n) c leaves:
+heap deposition through the layer bottom, a hopper outlet, a chute's downstream end) or *inflow*
+(flux (u.n) c_in enters with a prescribed c_in). The advective velocity seen by the SUPG term is
+u - u_m + chi w_p n_hat, so fixed-mesh and ALE scenes share one form.
+
+SUPG (streamline-upwind Petrov–Galerkin) adds sum_K int_K tau R(c) (a . grad v) with the strong
+residual R and
+
+    tau = ( (2 m / dt)^2 + 4 |a|^2 / h^2 + 9 (4 D / h^2)^2 )^(-1/2),        h = cell diameter,
+
+(Shakib–Hughes–Johan form; the time term is dropped for steady problems). ``supg="full"`` uses
+each species' own a (robust when segregation dominates, but sum_i c_i = 1 then drifts by O(h^2));
+``supg="bulk"`` uses the species-independent a = u - u_m and the same tau for all species, so the
+stabilisation terms sum to tau R(sum c) (a . grad v) and sum c = 1 is kept exactly. The optional
+discontinuity-capturing term adds an isotropic artificial diffusivity
+nu_dc = c_dc * h * |R(c_lag)| / (|grad c_lag| + eps) computed from the lagged iterate.
+
+Every species shares one compiled form: the species-dependent quantities (w_p, previous states,
+inflow and Dirichlet data, source) are :class:`dolfinx.fem.Function` objects whose values are
+copied in before each assembly.
+"""
+
+from __future__ import annotations
+
+import dolfinx_solver  # noqa: F401  (must precede dolfinx)
+
+from dataclasses import dataclass, field
+
+import ufl
+from dolfinx import fem
+
+__all__ = [
+    "SpeciesData",
+    "TransportTerms",
+    "diffusion_tensor",
+    "galerkin_operator",
+    "strong_residual",
+    "supg_tau",
+    "species_step_form",
+]
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class TransportTerms:
+    """Species-independent ingredients of the transport operator.
+
+    Attributes:
+        velocity: material velocity u (UFL vector of the mesh's geometric dimension).
+        shear_rate: gamma_dot (UFL scalar), the factor of the percolation velocity (eq. 3.6).
+        normal: unit vector n_hat along which percolation acts (UFL vector).
+        diffusivity: scalar D (UFL expression, Constant or Function).
+        diffusion: ``"isotropic"`` (K = D I) or ``"normal"`` (K = D n n^T, no streamwise diffusion).
+        layer_indicator: chi, 1 where segregation acts and 0 elsewhere (UFL scalar or float).
+        mesh_velocity: ALE mesh velocity u_m, or None on a fixed mesh.
+        dx: cell measure (with quadrature degree set by :func:`species_step_form`).
+        ds: exterior facet measure carrying facet tags.
+        outflow: facet-tag ids where the advective flux (u.n) c leaves.
+        inflow: facet-tag ids where the advective flux (u.n) c_in enters.
+        supg: ``"full"``, ``"bulk"`` or ``"off"`` (see the module docstring).
+        dc_coefficient: > 0 adds the lagged discontinuity-capturing diffusion with this c_dc.
+    """
+
+    velocity: ufl.core.expr.Expr
+    shear_rate: ufl.core.expr.Expr | float
+    normal: ufl.core.expr.Expr
+    diffusivity: ufl.core.expr.Expr
+    diffusion: str = "isotropic"
+    layer_indicator: ufl.core.expr.Expr | float = 1.0
+    mesh_velocity: ufl.core.expr.Expr | None = None
+    dx: ufl.Measure
+    ds: ufl.Measure
+    outflow: tuple[int, ...] = ()
+    inflow: tuple[int, ...] = ()
+    supg: str = "full"
+    dc_coefficient: float = 0.0
+
+
+@dataclass(slots=True, kw_only=True)
+class SpeciesData:
+    """Per-species data Functions, overwritten in place for each species before assembly.
+
+    Attributes:
+        seg: segregation sum s_i = sum_j S_ij c_j at the new level / iterate (w_p = gamma_dot s_i).
+        c_old: concentration at the previous time level (or x~ station when marching).
+        seg_old: s_i at the previous level (used by Crank–Nicolson only).
+        c_older: concentration two levels back (BDF2 only).
+        c_in: inflow concentration on the ``inflow`` facets.
+        source: volumetric source f (manufactured solutions), or None.
+        c_lag: lagged iterate for the discontinuity-capturing term, or None.
+    """
+
+    seg: fem.Function
+    c_old: fem.Function
+    seg_old: fem.Function | None = None
+    c_older: fem.Function | None = None
+    c_in: fem.Function | fem.Constant | None = None
+    source: fem.Function | ufl.core.expr.Expr | None = None
+    c_lag: fem.Function | None = None
+    extra: dict = field(default_factory=dict)
+
+
+def diffusion_tensor(terms: TransportTerms) -> ufl.core.expr.Expr:
+    """K = D I (isotropic) or D n n^T (diffusion normal to the free surface only, eq. 2.14)."""
+    if terms.diffusion == "isotropic":
+        return terms.diffusivity * ufl.Identity(len(terms.normal))
+    if terms.diffusion == "normal":
+        return terms.diffusivity * ufl.outer(terms.normal, terms.normal)
+    raise ValueError(f"unknown diffusion model {terms.diffusion!r}")
+
+
+def _flux_velocity(terms: TransportTerms, wp: ufl.core.expr.Expr) -> ufl.core.expr.Expr:
+    """b = u + chi w_p n_hat: the velocity carrying species mass (eq. 3.1)."""
+    return terms.velocity + terms.layer_indicator * wp * terms.normal
+
+
+def _advective_velocity(terms: TransportTerms, wp: ufl.core.expr.Expr) -> ufl.core.expr.Expr:
+    """a = u - u_m + chi w_p n_hat: the velocity relative to the (moving) mesh."""
+    b = _flux_velocity(terms, wp)
+    return b if terms.mesh_velocity is None else b - terms.mesh_velocity
+
+
+def galerkin_operator(c, v, terms: TransportTerms, data: SpeciesData, wp, *, source=True):
+    """Spatial Galerkin part G(c, v): conservative advection + segregation, ALE, diffusion, boundaries.
+
+    Integration by parts of div(b c - K grad c) leaves boundary terms only where the total flux is
+    not zero: advective outflow (u.n) c v and prescribed inflow (u.n) c_in v (eq. 2.15 elsewhere).
+    """
+    dx, ds = terms.dx, terms.ds
+    n = ufl.FacetNormal(v.ufl_function_space().mesh)
+    b = _flux_velocity(terms, wp)
+    K = diffusion_tensor(terms)
+    G = -c * ufl.dot(b, ufl.grad(v)) * dx + ufl.inner(K * ufl.grad(c), ufl.grad(v)) * dx
+    if terms.mesh_velocity is not None:
+        G += -ufl.dot(terms.mesh_velocity, ufl.grad(c)) * v * dx
+    un = ufl.dot(terms.velocity, n)
+    for tag in terms.outflow:
+        G += un * c * v * ds(tag)
+    if terms.inflow:
+        if data.c_in is None:
+            raise ValueError("inflow facets given but SpeciesData.c_in is None")
+        for tag in terms.inflow:
+            G += un * data.c_in * v * ds(tag)
+    if source and data.source is not None:
+        G += -data.source * v * dx
+    if terms.dc_coefficient > 0.0 and data.c_lag is not None:
+        G += _dc_viscosity(terms, data, wp) * ufl.inner(ufl.grad(c), ufl.grad(v)) * dx
+    return G
+
+
+def strong_residual(c, terms: TransportTerms, data: SpeciesData, wp, *, source=True):
+    """Strong spatial residual div(b c) - u_m . grad c - div(K grad c) - f, used by SUPG."""
+    b = _flux_velocity(terms, wp)
+    K = diffusion_tensor(terms)
+    r = ufl.div(b * c) - ufl.div(K * ufl.grad(c))
+    if terms.mesh_velocity is not None:
+        r -= ufl.dot(terms.mesh_velocity, ufl.grad(c))
+    if source and data.source is not None:
+        r -= data.source
+    return r
+
+
+def supg_tau(a, terms: TransportTerms, h, *, mass=None, dt=None):
+    """SUPG parameter tau = ((2m/dt)^2 + 4|a|^2/h^2 + 9 (4 D/h^2)^2)^(-1/2) (Shakib et al.)."""
+    inv2 = 4.0 * ufl.dot(a, a) / h**2 + 9.0 * (4.0 * terms.diffusivity / h**2) ** 2
+    if dt is not None:
+        m = 1.0 if mass is None else mass
+        inv2 += (2.0 * m / dt) ** 2
+    return 1.0 / ufl.sqrt(inv2 + 1e-300)
+
+
+def _dc_viscosity(terms: TransportTerms, data: SpeciesData, wp):
+    """Lagged residual-based discontinuity-capturing diffusivity c_dc h |R| / (|grad c| + eps)."""
+    mesh = data.c_lag.function_space.mesh
+    h = ufl.CellDiameter(mesh)
+    r = strong_residual(data.c_lag, terms, data, wp)
+    grad_norm = ufl.sqrt(ufl.dot(ufl.grad(data.c_lag), ufl.grad(data.c_lag)) + 1e-12)
+    return terms.dc_coefficient * h * abs(r) / grad_norm
+
+
+def species_step_form(
+    V: fem.FunctionSpace,
+    terms: TransportTerms,
+    data: SpeciesData,
+    *,
+    scheme: str,
+    dt: fem.Constant | None = None,
+    mass: ufl.core.expr.Expr | None = None,
+    mass_old: ufl.core.expr.Expr | None = None,
+) -> tuple[ufl.Form, ufl.Form]:
+    """Bilinear and linear forms (a, L) of one linearised step for one species.
+
+    Args:
+        V: scalar concentration space.
+        terms: species-independent operator ingredients.
+        data: species data Functions (overwritten per species before assembly).
+        scheme: ``"steady"``, ``"euler"`` (backward Euler), ``"cn"`` (Crank–Nicolson) or ``"bdf2"``.
+        dt: time step (or x~ step when marching) as a Constant; required unless steady.
+        mass: mass weight m at the new level (default 1); ``u~`` when marching in x~.
+        mass_old: mass weight at the old level (default: ``mass``).
+
+    Returns:
+        ``(a, L)`` with the species concentration as the trial function.
+    """
+    c, v = ufl.TrialFunction(V), ufl.TestFunction(V)
+    mesh = V.mesh
+    h = ufl.CellDiameter(mesh)
+    wp = terms.shear_rate * data.seg
+    m = 1.0 if mass is None else mass
+    m_old = m if mass_old is None else mass_old
+    a_vel = _advective_velocity(terms, wp)
+
+    if scheme == "steady":
+        F = galerkin_operator(c, v, terms, data, wp)
+        R = strong_residual(c, terms, data, wp)
+        tau_args = {}
+    elif scheme in ("euler", "cn"):
+        if dt is None:
+            raise ValueError("dt is required for time-dependent schemes")
+        theta = 1.0 if scheme == "euler" else 0.5
+        dmc = (m * c - m_old * data.c_old) / dt
+        F = dmc * v * terms.dx + theta * galerkin_operator(c, v, terms, data, wp)
+        R = dmc + theta * strong_residual(c, terms, data, wp)
+        if scheme == "cn":
+            seg_old = data.seg_old if data.seg_old is not None else data.seg
+            wp_old = terms.shear_rate * seg_old
+            F += (1.0 - theta) * galerkin_operator(data.c_old, v, terms, data, wp_old)
+            R += (1.0 - theta) * strong_residual(data.c_old, terms, data, wp_old)
+        tau_args = {"mass": m, "dt": dt}
+    elif scheme == "bdf2":
+        if dt is None or data.c_older is None:
+            raise ValueError("bdf2 needs dt and SpeciesData.c_older")
+        dmc = m * (3.0 * c - 4.0 * data.c_old + data.c_older) / (2.0 * dt)
+        F = dmc * v * terms.dx + galerkin_operator(c, v, terms, data, wp)
+        R = dmc + strong_residual(c, terms, data, wp)
+        tau_args = {"mass": 1.5 * m, "dt": dt}
+    else:
+        raise ValueError(f"unknown scheme {scheme!r}")
+
+    if terms.supg == "bulk":
+        a_vel = _advective_velocity(terms, 0.0)
+    if terms.supg in ("full", "bulk"):
+        F += supg_tau(a_vel, terms, h, **tau_args) * R * ufl.dot(a_vel, ufl.grad(v)) * terms.dx
+    elif terms.supg != "off":
+        raise ValueError(f"unknown supg mode {terms.supg!r}")
+    return ufl.system(F)

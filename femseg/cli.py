@@ -1,0 +1,150 @@
+"""Command-line entry point ``femseg`` (also ``python -m femseg``).
+
+Each subcommand is added by one ``_add_<name>(subparsers)`` function listed in
+:data:`SUBCOMMANDS`; it registers its arguments and sets ``handler`` (a function taking the parsed
+namespace and returning an exit status). Any :class:`~femseg.errors.FemsegError` is printed as
+``femseg: error: <message>`` on stderr with exit status 2 (argparse usage errors exit 2 too).
+
+``femseg params`` prints the segregation matrix S (eq. 3.3 or 3.12), kappa, Pe and L of the chute
+scaling, eq. (2.13), as JSON, e.g.::
+
+    femseg params --sizes 2,3.2,5 --q 3400 --delta 22 --D 5.1
+    femseg params --densities 2500,5000 --d 3 --q 3400 --delta 22 --D 5.1
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Callable, Sequence
+
+from femseg import groups
+from femseg.errors import FemsegError, require_positive
+from femseg.segregation import DensitySegregation, SizeSegregation
+
+__all__ = ["main", "build_parser", "SUBCOMMANDS"]
+
+
+def _parse_list(field: str, text: str) -> list[float]:
+    """Parse ``"2,3.2,5"`` into floats, naming ``field`` on failure."""
+    items = [item.strip() for item in text.split(",")]
+    if not text.strip() or any(not item for item in items):
+        raise FemsegError(field, f"got {text!r}", "a comma-separated list of numbers, e.g. 2,3.2,5")
+    try:
+        return [float(item) for item in items]
+    except ValueError:
+        raise FemsegError(field, f"could not parse {text!r}",
+                          "a comma-separated list of numbers, e.g. 2,3.2,5") from None
+
+
+def _add_params(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser(
+        "params",
+        help="segregation matrix S, kappa, Pe and L for a discrete mixture",
+        description="Print S (mm, eq. 3.3 / 3.12), kappa = S/S_ls, Pe = 2 q S_ls/(delta D) and "
+        "L = delta^2/S_ls (eq. 2.13) as JSON.",
+    )
+    kind = parser.add_mutually_exclusive_group(required=True)
+    kind.add_argument("--sizes", help="species diameters in mm, comma-separated (e.g. 2,3.2,5)")
+    kind.add_argument("--densities", help="species densities in kg/m^3, comma-separated")
+    parser.add_argument("--d", help="particle diameter in mm (density mixtures)")
+    parser.add_argument("--q", required=True, help="2-D feed rate in mm^2/s")
+    parser.add_argument("--delta", required=True, help="flowing layer thickness in mm")
+    parser.add_argument("--D", required=True, help="diffusion coefficient in mm^2/s")
+    parser.add_argument("--B", help="size-segregation constant of eq. 3.3 (default 0.26)")
+    parser.add_argument("--C-D", dest="C_D",
+                        help="density-segregation constant of eq. 3.12 (default 0.081)")
+    parser.add_argument("--allow-extrapolation", action="store_true",
+                        help="accept pair ratios outside the fitted range of eq. 3.3 / 3.12")
+    parser.set_defaults(handler=_run_params)
+
+
+def _run_params(args: argparse.Namespace) -> int:
+    q = require_positive("q", args.q, units="mm^2/s")
+    delta = require_positive("delta", args.delta, units="mm")
+    D = require_positive("D", args.D, units="mm^2/s")
+    if args.sizes is not None:
+        if args.C_D is not None or args.d is not None:
+            raise FemsegError("C-D" if args.C_D is not None else "d",
+                              "only applies to --densities", "--B with --sizes")
+        field, units = "sizes", "mm"
+        values = _parse_list(field, args.sizes)
+        model = SizeSegregation(B=0.26 if args.B is None else args.B)
+        constants = {"B": {"value": model.B, "units": "1"}}
+    else:
+        if args.B is not None:
+            raise FemsegError("B", "only applies to --sizes", "--C-D and --d with --densities")
+        if args.d is None:
+            raise FemsegError("d", "is required with --densities", "a diameter > 0 mm")
+        field, units = "densities", "kg/m^3"
+        values = _parse_list(field, args.densities)
+        model = DensitySegregation(d=args.d, C_D=0.081 if args.C_D is None else args.C_D)
+        constants = {"C_D": {"value": model.C_D, "units": "1"},
+                     "d": {"value": model.d, "units": "mm"}}
+    if len(values) < 2:
+        raise FemsegError(field, f"got {len(values)} species", "at least two species")
+    S = model.matrix(values, allow_extrapolation=args.allow_extrapolation, field=field)
+    k = groups.kappa(S)
+    large, small = groups.extreme_pair(S)
+    S_ls = float(S[large, small])
+    report = {
+        "inputs": {
+            field: {"value": values, "units": units},
+            "q": {"value": q, "units": "mm^2/s"},
+            "delta": {"value": delta, "units": "mm"},
+            "D": {"value": D, "units": "mm^2/s"},
+            **constants,
+            "allow_extrapolation": bool(args.allow_extrapolation),
+        },
+        "model": model.property,
+        "S": S.tolist(),
+        "S_units": "mm",
+        "kappa": k.tolist(),
+        "extreme_pair": {"rising": large, "sinking": small},
+        "S_ls": S_ls,
+        "Pe": groups.peclet_chute(q, S_ls, delta, D),
+        "L": groups.segregation_length(delta, S_ls),
+        "L_units": "mm",
+    }
+    print(json.dumps(report, indent=2))
+    return 0
+
+
+SUBCOMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [_add_params]
+"""Functions adding one subcommand each; append to add a subcommand."""
+
+
+class _Parser(argparse.ArgumentParser):
+    """Argument parser whose usage errors read ``femseg: error: ...`` for every subcommand."""
+
+    def error(self, message: str) -> None:  # type: ignore[override]
+        self.print_usage(sys.stderr)
+        self.exit(2, f"femseg: error: {message}\n")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The ``femseg`` argument parser with every subcommand of :data:`SUBCOMMANDS`."""
+    parser = _Parser(
+        prog="femseg", description="Finite-element prediction of granular segregation."
+    )
+    subparsers = parser.add_subparsers(
+        dest="command", required=True, metavar="COMMAND", parser_class=_Parser
+    )
+    for add in SUBCOMMANDS:
+        add(subparsers)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the ``femseg`` command line; return the exit status (0 ok, 2 bad input)."""
+    parser = build_parser()
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exc:  # argparse usage errors (status 2) and --help (status 0)
+        return int(exc.code or 0)
+    try:
+        return int(args.handler(args))
+    except FemsegError as exc:
+        print(f"femseg: error: {exc}", file=sys.stderr)
+        return 2

@@ -6,8 +6,10 @@ species-dependent data — the lagged percolation speed w_p,i = gamma_dot sum_j 
 ``(n_local_dofs, n_species)`` and are copied into the form's coefficient Functions before each
 assembly. The nonlinearity (w_p depends on all c_j) is resolved by Picard iteration on the lagged
 w_p; since S is antisymmetric, sum_i w_p,i c_i = 0 at convergence and sum_i c_i = 1 is preserved
-(its drift is measured, not imposed). All n species are solved (none is eliminated through
-sum c = 1), which treats species symmetrically and makes the drift an independent check.
+(its drift is measured, not imposed). By default all n species are solved (``closure="all"``),
+which treats species symmetrically and makes the drift an independent check of the discretisation;
+``closure="eliminate"`` solves n - 1 species and sets c_n = 1 - sum of the others (eq. 2.16), which
+puts the whole discretisation error of sum c into the last species. BENCHMARKS.md compares both.
 """
 
 from __future__ import annotations
@@ -59,6 +61,7 @@ class SpeciesSystem:
         picard: Picard options.
         petsc_options: merged into the default KSP options.
         quadrature_degree: explicit quadrature degree for every integral.
+        closure: ``"all"`` (solve n species) or ``"eliminate"`` (solve n - 1, c_n = 1 - sum).
     """
 
     def __init__(
@@ -77,8 +80,12 @@ class SpeciesSystem:
         picard: PicardOptions = PicardOptions(),
         petsc_options: dict | None = None,
         quadrature_degree: int = 4,
+        closure: str = "all",
         prefix: str = "species",
     ) -> None:
+        if closure not in ("all", "eliminate"):
+            raise FemsegError("numerics.closure", f"unknown value {closure!r}", "all, eliminate")
+        self.closure = closure
         S = np.asarray(segregation, dtype=float)
         if S.ndim != 2 or S.shape[0] != S.shape[1]:
             raise FemsegError("segregation", f"expected a square matrix, got shape {S.shape}")
@@ -185,10 +192,13 @@ class SpeciesSystem:
         change = np.inf
         for k in range(1, opts.max_iterations + 1):
             W = self.segregation_sum(C_iter)
-            for i in range(self.n):
+            solved = self.n if self.closure == "all" else self.n - 1
+            for i in range(solved):
                 self._load_species(i, W, W_old)
                 self.linear_iterations += solver.solve(self.c)
                 C_new[:, i] = self.c.x.array
+            if solved < self.n:
+                C_new[:, -1] = 1.0 - C_new[:, :-1].sum(axis=1)
             local = np.max(np.abs(C_new[: self.n_owned] - C_iter[: self.n_owned]), initial=0.0)
             change = self.comm.allreduce(local, op=MPI.MAX)
             if not np.isfinite(change):

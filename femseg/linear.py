@@ -87,9 +87,11 @@ class LinearSolver:
         with self.b.localForm() as b_local:
             b_local.set(0.0)
         fem_petsc.assemble_vector(self.b, self.L)
-        fem_petsc.apply_lifting(self.b, [self.a], bcs=[self.bcs])
+        if self.bcs:
+            fem_petsc.apply_lifting(self.b, [self.a], bcs=[self.bcs])
         self.b.ghostUpdate(addv=PETSc.InsertMode.ADD, mode=PETSc.ScatterMode.REVERSE)
-        fem_petsc.set_bc(self.b, self.bcs)
+        if self.bcs:
+            fem_petsc.set_bc(self.b, self.bcs)
 
     def solve(self, out: fem.Function, *, reassemble_matrix: bool = True) -> int:
         """Assemble and solve into ``out``; return the KSP iteration count.

@@ -32,7 +32,8 @@ def march(
     ``system.C_old`` must hold the inlet profiles at ``stations[0]``. Before each step,
     ``set_station(x_new, x_old)`` updates the mass weights / velocities for the step and
     ``system.dt`` is set to x_new - x_old. After each accepted step ``on_station(k, x_k, system)`` is
-    called (k = 1, 2, ...), so a scene can record profiles and fluxes as it goes.
+    called (k = 1, 2, ...), so a scene can record profiles and fluxes as it goes. The first Picard
+    iterate of each step extrapolates the two previous stations linearly.
 
     Returns:
         The total number of Picard iterations.
@@ -41,12 +42,17 @@ def march(
     if stations.ndim != 1 or stations.size < 2 or np.any(np.diff(stations) <= 0.0):
         raise ValueError("stations must be an increasing 1-D array of at least two values")
     system.C[:] = system.C_old
+    system.C_older[:] = system.C_old
     total = 0
     for k in range(1, stations.size):
         x_old, x_new = stations[k - 1], stations[k]
         set_station(x_new, x_old)
-        system.dt.value = x_new - x_old
-        total += system.solve()
+        step = x_new - x_old
+        # Linear extrapolation of the last two stations: a better first Picard iterate.
+        slope = 0.0 if k == 1 else step / (x_old - stations[k - 2])
+        guess = system.C_old + slope * (system.C_old - system.C_older)
+        system.dt.value = step
+        total += system.solve(guess=guess)
         system.advance()
         if on_station is not None:
             on_station(k, x_new, system)

@@ -37,11 +37,14 @@ class PicardOptions:
         tol: stop when max_i,node |c_i^(k+1) - c_i^(k)| < tol.
         max_iterations: raise :class:`FemsegError` beyond this.
         relaxation: under-relaxation factor omega in (0, 1] (1 = plain Picard).
+        gauss_seidel: update the segregation sums with each new species within a sweep
+            (Gauss–Seidel ordering; fewer sweeps than the Jacobi ordering).
     """
 
     tol: float = 1e-9
     max_iterations: int = 50
     relaxation: float = 1.0
+    gauss_seidel: bool = True
 
 
 class SpeciesSystem:
@@ -197,6 +200,8 @@ class SpeciesSystem:
                 self._load_species(i, W, W_old)
                 self.linear_iterations += solver.solve(self.c)
                 C_new[:, i] = self.c.x.array
+                if opts.gauss_seidel:  # later species see the new c_i in their w_p
+                    W += np.outer(C_new[:, i] - C_iter[:, i], self.S[:, i])
             if solved < self.n:
                 C_new[:, -1] = 1.0 - C_new[:, :-1].sum(axis=1)
             local = np.max(np.abs(C_new[: self.n_owned] - C_iter[: self.n_owned]), initial=0.0)

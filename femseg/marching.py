@@ -17,6 +17,7 @@ from collections.abc import Callable
 
 import numpy as np
 
+from femseg.errors import FemsegError
 from femseg.species import SpeciesSystem
 
 
@@ -39,8 +40,11 @@ def march(
         The total number of Picard iterations.
     """
     stations = np.asarray(stations, dtype=float)
-    if stations.ndim != 1 or stations.size < 2 or np.any(np.diff(stations) <= 0.0):
-        raise ValueError("stations must be an increasing 1-D array of at least two values")
+    if stations.ndim != 1 or stations.size < 2 or not np.all(np.diff(stations) > 0.0):
+        raise FemsegError(
+            "stations", f"got {stations.size} value(s), not strictly increasing or not finite",
+            "a strictly increasing 1-D array of at least two finite x~ values",
+        )
     system.C[:] = system.C_old
     system.C_older[:] = system.C_old
     total = 0

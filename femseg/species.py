@@ -24,8 +24,8 @@ import ufl
 from dolfinx import fem
 from mpi4py import MPI
 
-from femseg.errors import FemsegError
-from femseg.forms.transport import SpeciesData, TransportTerms, species_step_form
+from femseg.errors import FemsegError, require_choice, require_int, require_positive, require_range
+from femseg.forms.transport import SCHEMES, SpeciesData, TransportTerms, species_step_form
 from femseg.linear import LinearSolver
 
 
@@ -45,6 +45,11 @@ class PicardOptions:
     max_iterations: int = 50
     relaxation: float = 1.0
     gauss_seidel: bool = True
+
+    def __post_init__(self) -> None:
+        require_positive("numerics.picard_tol", self.tol)
+        require_int("numerics.picard_max_iterations", self.max_iterations, 1)
+        require_range("numerics.relaxation", self.relaxation, 0.0, 1.0, lo_open=True)
 
 
 class SpeciesSystem:
@@ -86,12 +91,15 @@ class SpeciesSystem:
         closure: str = "all",
         prefix: str = "species",
     ) -> None:
-        if closure not in ("all", "eliminate"):
-            raise FemsegError("numerics.closure", f"unknown value {closure!r}", "all, eliminate")
-        self.closure = closure
+        self.closure = require_choice("numerics.closure", closure, ("all", "eliminate"))
+        require_choice("numerics.scheme", scheme, SCHEMES)
+        if scheme != "steady" and dt is None:
+            raise FemsegError("numerics.dt", f"scheme {scheme!r} needs a time step", "a Constant > 0")
         S = np.asarray(segregation, dtype=float)
         if S.ndim != 2 or S.shape[0] != S.shape[1]:
             raise FemsegError("segregation", f"expected a square matrix, got shape {S.shape}")
+        if not np.all(np.isfinite(S)):
+            raise FemsegError("segregation", "matrix has non-finite entries", "finite values")
         if not np.allclose(S, -S.T, atol=1e-14 * max(1.0, np.abs(S).max())):
             raise FemsegError("segregation", "matrix is not antisymmetric", "S_ij = -S_ji")
         self.V = V
@@ -233,6 +241,11 @@ class SpeciesSystem:
 
     def set_state(self, C: np.ndarray) -> None:
         """Set all levels (current, old, older) to ``C`` (initial condition)."""
+        C = np.asarray(C, dtype=float)
+        if C.shape != self.C.shape:
+            raise FemsegError(
+                "initial_state", f"shape {C.shape}", f"(local dofs, species) = {self.C.shape}"
+            )
         self.C[:] = C
         self.C_old[:] = C
         self.C_older[:] = C

@@ -29,7 +29,10 @@ residual R and
 
     tau = ( (2 m / dt)^2 + 4 |a|^2 / h^2 + 9 (4 D / h^2)^2 )^(-1/2),        h = cell diameter,
 
-(Shakib–Hughes–Johan form; the time term is dropped for steady problems). ``supg="full"`` uses
+(Shakib–Hughes–Johan form; the time term is dropped for steady problems). Because tau depends on
+dt, refining dt also changes the stabilisation: a self-convergence study in dt of an SUPG-stabilised
+Crank–Nicolson run therefore sees that change too (measured orders 1.48, 1.18 with ``"full"``; the
+temporal-order tests isolate the time schemes with SUPG off). ``supg="full"`` uses
 each species' own a (robust when segregation dominates, but sum_i c_i = 1 then drifts by O(h^2));
 ``supg="bulk"`` uses the species-independent a = u - u_m and the same tau for all species, so the
 stabilisation terms sum to tau R(sum c) (a . grad v) and sum c = 1 is kept exactly. The optional
@@ -50,7 +53,16 @@ from dataclasses import dataclass, field
 import ufl
 from dolfinx import fem
 
+from femseg.errors import FemsegError, require_choice
+
+SCHEMES = ("steady", "euler", "cn", "bdf2")
+SUPG_MODES = ("full", "bulk", "off")
+DIFFUSION_MODELS = ("isotropic", "normal")
+
 __all__ = [
+    "DIFFUSION_MODELS",
+    "SCHEMES",
+    "SUPG_MODES",
     "SpeciesData",
     "TransportTerms",
     "diffusion_tensor",
@@ -95,6 +107,12 @@ class TransportTerms:
     supg: str = "full"
     dc_coefficient: float = 0.0
 
+    def __post_init__(self) -> None:
+        require_choice("numerics.supg", self.supg, SUPG_MODES)
+        require_choice("numerics.diffusion", self.diffusion, DIFFUSION_MODELS)
+        if not self.dc_coefficient >= 0.0:
+            raise FemsegError("numerics.dc_coefficient", f"got {self.dc_coefficient!r}", "[0, inf)")
+
 
 @dataclass(slots=True, kw_only=True)
 class SpeciesData:
@@ -124,9 +142,7 @@ def diffusion_tensor(terms: TransportTerms) -> ufl.core.expr.Expr:
     """K = D I (isotropic) or D n n^T (diffusion normal to the free surface only, eq. 2.14)."""
     if terms.diffusion == "isotropic":
         return terms.diffusivity * ufl.Identity(len(terms.normal))
-    if terms.diffusion == "normal":
-        return terms.diffusivity * ufl.outer(terms.normal, terms.normal)
-    raise ValueError(f"unknown diffusion model {terms.diffusion!r}")
+    return terms.diffusivity * ufl.outer(terms.normal, terms.normal)
 
 
 def _flux_velocity(terms: TransportTerms, wp: ufl.core.expr.Expr) -> ufl.core.expr.Expr:
@@ -158,7 +174,10 @@ def galerkin_operator(c, v, terms: TransportTerms, data: SpeciesData, wp, *, sou
         G += un * c * v * ds(tag)
     if terms.inflow:
         if data.c_in is None:
-            raise ValueError("inflow facets given but SpeciesData.c_in is None")
+            raise FemsegError(
+                "inflow", "inflow facets are declared but no inflow concentration was given",
+                "SpeciesSystem(with_inflow=True) with the inflow array set",
+            )
         for tag in terms.inflow:
             G += un * data.c_in * v * ds(tag)
     if source and data.source is not None:
@@ -222,6 +241,11 @@ def species_step_form(
     Returns:
         ``(a, L)`` with the species concentration as the trial function.
     """
+    require_choice("numerics.scheme", scheme, SCHEMES)
+    if scheme != "steady" and dt is None:
+        raise FemsegError("numerics.dt", f"scheme {scheme!r} needs a time step", "a Constant > 0")
+    if scheme == "bdf2" and data.c_older is None:
+        raise FemsegError("numerics.scheme", "bdf2 needs the level n-1 (SpeciesData.c_older)")
     c, v = ufl.TrialFunction(V), ufl.TestFunction(V)
     mesh = V.mesh
     h = ufl.CellDiameter(mesh)
@@ -235,8 +259,6 @@ def species_step_form(
         R = strong_residual(c, terms, data, wp)
         tau_args = {}
     elif scheme in ("euler", "cn"):
-        if dt is None:
-            raise ValueError("dt is required for time-dependent schemes")
         theta = 1.0 if scheme == "euler" else 0.5
         dmc = (m * c - m_old * data.c_old) / dt
         F = dmc * v * terms.dx + theta * galerkin_operator(c, v, terms, data, wp)
@@ -247,20 +269,14 @@ def species_step_form(
             F += (1.0 - theta) * galerkin_operator(data.c_old, v, terms, data, wp_old)
             R += (1.0 - theta) * strong_residual(data.c_old, terms, data, wp_old)
         tau_args = {"mass": m, "dt": dt}
-    elif scheme == "bdf2":
-        if dt is None or data.c_older is None:
-            raise ValueError("bdf2 needs dt and SpeciesData.c_older")
+    else:  # bdf2
         dmc = m * (3.0 * c - 4.0 * data.c_old + data.c_older) / (2.0 * dt)
         F = dmc * v * terms.dx + galerkin_operator(c, v, terms, data, wp)
         R = dmc + strong_residual(c, terms, data, wp)
         tau_args = {"mass": 1.5 * m, "dt": dt}
-    else:
-        raise ValueError(f"unknown scheme {scheme!r}")
 
     if terms.supg == "bulk":
         a_vel = _advective_velocity(terms, 0.0)
     if terms.supg in ("full", "bulk"):
         F += supg_tau(a_vel, terms, h, **tau_args) * R * ufl.dot(a_vel, ufl.grad(v)) * terms.dx
-    elif terms.supg != "off":
-        raise ValueError(f"unknown supg mode {terms.supg!r}")
     return ufl.system(F)

@@ -168,7 +168,7 @@ class SpeciesSystem:
         d = self.data
         d.seg.x.array[:] = W[:, i]
         d.c_old.x.array[:] = self.C_old[:, i]
-        if d.seg_old is not None:
+        if d.seg_old is not None and W_old is not None:  # only the cn form reads it
             d.seg_old.x.array[:] = W_old[:, i]
         if d.c_older is not None:
             d.c_older.x.array[:] = self.C_older[:, i]

@@ -21,6 +21,7 @@ from collections.abc import Callable, Sequence
 
 from femseg import groups
 from femseg.errors import FemsegError, require_positive
+from femseg.run import add_run, add_sweep
 from femseg.segregation import DensitySegregation, SizeSegregation
 
 __all__ = ["main", "build_parser", "SUBCOMMANDS"]
@@ -111,7 +112,7 @@ def _run_params(args: argparse.Namespace) -> int:
     return 0
 
 
-SUBCOMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [_add_params]
+SUBCOMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [_add_params, add_run, add_sweep]
 """Functions adding one subcommand each; append to add a subcommand."""
 
 

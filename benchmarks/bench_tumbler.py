@@ -1,0 +1,121 @@
+"""Tumbler benchmark: error of <a~> after one rotation against run time, over mesh and step.
+
+Each setting ``h_layer:h_bed:dt`` is run from the well-mixed start to ``--rotations`` rotations
+with Crank–Nicolson (or ``--scheme``); <a~> is then sampled on a fixed cloud of points inside
+the half disk (a 61 x 31 grid clipped to r~ < 0.97) and on the 45 deg radial line. The error
+of a setting is the RMS difference of the cloud samples from the reference setting (the first
+one given with ``--reference``, normally the finest run), in units of a~.
+
+Usage (serial or ``mpirun -n 2``)::
+
+    python benchmarks/bench_tumbler.py --case bidisperse --reference 0.01:0.01:0.0025 \\
+        --settings 0.04:0.08:0.02 0.02:0.04:0.01 0.01:0.01:0.001 --save /tmp/tumbler_bench
+
+Samples of every run are saved to ``--save/<case>_<setting>.npz``; a setting whose file exists
+is not rerun (so the reference is computed once). Results: benchmarks/results/tumbler.md.
+"""
+
+import dolfinx_solver  # noqa: F401  (must precede dolfinx)
+
+import argparse
+import json
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+from mpi4py import MPI
+
+from femseg.config import validate
+from femseg.scenes import tumbler
+from femseg.species import PicardOptions
+from femseg.timestepping import StepControl, TimeStepper
+
+CASES = {
+    "bidisperse": {"distribution": "discrete", "values": [0.5, 1.5]},
+    "poly20": {"distribution": "uniform", "a_min": 0.5, "a_max": 1.5, "d_alpha": 0.05},
+}
+
+
+def cloud() -> np.ndarray:
+    """Fixed sample points inside the half disk (r~ < 0.97), shape (n, 3)."""
+    x, z = np.meshgrid(np.linspace(-0.97, 0.97, 61), np.linspace(-0.97, -0.005, 31))
+    keep = x**2 + z**2 < 0.97**2
+    return np.column_stack([x[keep], z[keep], np.zeros(keep.sum())])
+
+
+def run_setting(case: str, setting: str, *, rotations: float, scheme: str, picard_tol: float):
+    h_layer, h_bed, dt = (float(v) for v in setting.split(":"))
+    model = tumbler.build_model(validate({"mixture": CASES[case]}, tumbler.SCHEMA))
+    comm = MPI.COMM_WORLD
+    comm.barrier()
+    start = time.perf_counter()
+    problem = tumbler.TumblerProblem(model, h_layer=h_layer, h_bed=h_bed, scheme=scheme, dt=dt,
+                                     picard=PicardOptions(tol=picard_tol))
+    system = problem.system
+    system.set_state(problem.well_mixed())
+    mass0 = problem.integrals.mass(system.C)
+    setup = time.perf_counter() - start
+    stats = TimeStepper(system, StepControl(scheme=scheme, dt=dt)).run(2 * math.pi * rotations)
+    comm.barrier()
+    wall = time.perf_counter() - start
+    mean = problem.mean_property(system.C_old)
+    mass = problem.integrals.mass(system.C_old)
+    r, line = tumbler.radial_line(101, r_max=0.97)
+    return {
+        "cloud": tumbler.evaluate_at_points(mean, cloud()),
+        "line": tumbler.evaluate_at_points(mean, line),
+        "r": r,
+        "wall_s": wall, "setup_s": setup, "dofs": problem.dofs, "cells": problem.cells,
+        "species": model.n, "steps": stats["steps"], "picard": stats["picard"],
+        "linear": stats["linear"], "ranks": comm.size,
+        "mass_error": float((np.abs(mass - mass0) / mass0).max()),
+        "sum_drift": system.sum_drift(system.C_old),
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--case", choices=sorted(CASES), default="bidisperse")
+    parser.add_argument("--reference", required=True, help="h_layer:h_bed:dt of the reference")
+    parser.add_argument("--settings", nargs="+", default=[])
+    parser.add_argument("--rotations", type=float, default=1.0)
+    parser.add_argument("--scheme", default="cn")
+    parser.add_argument("--picard-tol", type=float, default=1e-8)
+    parser.add_argument("--save", default="/tmp/tumbler_bench")
+    args = parser.parse_args()
+    comm = MPI.COMM_WORLD
+    save = Path(args.save)
+    rows = []
+    for setting in [args.reference, *args.settings]:
+        path = save / f"{args.case}_{args.scheme}_{setting.replace(':', '_')}_np{comm.size}.npz"
+        if path.is_file():
+            with np.load(path) as data:
+                result = {k: data[k] for k in data.files}
+            result = {k: (v.item() if v.ndim == 0 else v) for k, v in result.items()}
+        else:
+            result = run_setting(args.case, setting, rotations=args.rotations,
+                                 scheme=args.scheme, picard_tol=args.picard_tol)
+            if comm.rank == 0:
+                save.mkdir(parents=True, exist_ok=True)
+                np.savez(path, **result)
+        rows.append((setting, result))
+    ref = rows[0][1]
+    if comm.rank != 0:
+        return
+    print(f"case {args.case}, {args.rotations:g} rotation(s), scheme {args.scheme}, "
+          f"{comm.size} rank(s); reference {args.reference}")
+    print("| h_layer:h_bed:dt | dofs/species | steps | Picard/step | wall s | RMS err <a~> | "
+          "max err line | mass err | sum drift |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    for setting, res in rows:
+        err = float(np.sqrt(np.nanmean((res["cloud"] - ref["cloud"]) ** 2)))
+        line = float(np.nanmax(np.abs(res["line"] - ref["line"])))
+        print(f"| {setting} | {res['dofs']} | {res['steps']} | "
+              f"{res['picard'] / max(res['steps'], 1):.2f} | {res['wall_s']:.1f} | {err:.2e} | "
+              f"{line:.2e} | {res['mass_error']:.1e} | {res['sum_drift']:.1e} |")
+    print(json.dumps({s: {"wall_s": r["wall_s"], "dofs": int(r["dofs"])} for s, r in rows}))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,670 @@
+"""Transient polydisperse segregation in a half-full rotating tumbler (sec. 3.4, figs. 3.6-3.7).
+
+Domain and kinematics: the lower half of the unit disk (lengths scaled by R, time by 1/omega,
+eq. 3.10) with the lens-shaped flowing layer -delta~(x~) < z~ <= 0, delta~ = eps sqrt(1 - x~^2)
+(eq. F.3, eps = delta0/R) meshed as its own region (:mod:`femseg.meshes.tumbler`). In the layer
+the velocity is the constant-shear field of eq. (F.5); the bed rotates as a solid body (F.1-F.2).
+
+Dimensionless equation (eq. 3.11 re-derived; its printed factor "(1 - eps^2)/(R eps^2)" is the
+segregation factor below). With w_p,i = gamma_dot sum_j S_ij c_j (eq. 3.6) and gamma_dot =
+omega (R^2/delta0^2 - 1) in the layer (F.1), dividing eq. (3.4) by omega/1 and lengths by R:
+
+    dc_i/dt~ + div~(u~ c_i) + d/dz~(chi gamma~ sum_j (S_ij/R) c_i c_j) = d/dz~(chi D~ dc_i/dz~),
+    gamma~ = (1 - eps^2)/eps^2,   D~ = D/(omega R^2),
+
+chi = 1 in the layer and 0 in the bed: segregation and diffusion act only in the layer, the bed
+only rotates. Diffusion is normal to the free surface (the seed neglects streamwise diffusion);
+``diffusion.direction = "isotropic"`` is available. D follows eq. (5.5),
+D = C gamma_bar d_bar^2 with C = 0.1 and the mean layer shear rate gamma_bar = omega
+(R^2/delta0^2 - 1) of eq. (F.1), as the seed does (App. F); a constant D may be given instead.
+eps defaults to 0.15 (the seed measures delta0 from DEM and does not print it).
+
+Discretisation: continuous P1 concentrations (material crosses the layer bottom), the core's
+conservative Galerkin form with SUPG along the bulk velocity only (``supg = "bulk"``, which keeps
+sum_i c_i = 1 up to the Picard tolerance), Crank–Nicolson (the seed's scheme) or backward
+Euler/BDF2, fixed or adaptive steps (:mod:`femseg.timestepping`).
+
+Velocity from a stream function. The analytic (F.5) interpolated into a DG space is not
+divergence-free, and with the conservative form sum_i c_i then drifts by O(1) within a fraction
+of a rotation (measured: 1.5 after t~ = 0.2 on h = 0.05). femseg therefore uses
+
+    u~ = (d psi/dz~, -d psi/dx~),   psi = A (z~^2/2 + delta~ z~) in the layer,
+                                    psi = (x~^2 + z~^2 - 1)/2 in the bed,    A = (1-eps^2)/eps^2,
+
+which reproduces (F.5) and (F.1-F.2) exactly; psi is continuous across the layer bottom (its
+kink is the tangential velocity jump) and zero on the free surface and the wall. psi is
+interpolated into P2 per region on the conforming mesh and set to 0 on all boundary dofs, so
+the discrete velocity is piecewise linear, divergence-free in every cell, has a continuous
+normal component across every edge and u.n = 0 on the discrete boundary: constants are
+transported exactly and the closed-domain budget int c_i dx is conserved to round-off.
+
+Outputs (``out``): ``summary.json``; per requested rotation ``profiles/line_rot_<k>.csv`` (the
+mean property <a~> = sum_i c_i a~_i along the radial line 45 deg below the surface from the
+surface midpoint, fig. 3.7, with the species concentrations), ``maps/rot_<k>.png`` (fig. 3.6)
+and ``fields/rot_<k>.bp`` (ParaView); ``profiles.png`` (all profiles, layer bottom marked);
+``rmsd`` against user data points ([[data]] tables) in the bed, as in sec. 3.4. A steady state
+is detected when the relative change of <a~> over one rotation,
+||<a~>_k - <a~>_(k-1)||_L2 / ||<a~>_k - <a~>_0||_L2, falls below ``run.steady_tol``.
+
+Checkpoints go to ``checkpoint/`` every ``run.checkpoint_every`` steps (rank-independent, see
+:mod:`femseg.checkpoint`); ``resume=True`` continues from the newest one.
+"""
+
+from __future__ import annotations
+
+import dolfinx_solver  # noqa: F401  (must precede dolfinx)
+
+import hashlib
+import json
+import math
+import time
+from collections.abc import Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import ufl
+from dolfinx import fem, geometry
+from dolfinx import mesh as dmesh
+from mpi4py import MPI
+
+from femseg import groups
+from femseg.config import OUTPUTS, Field, Params, Section, register_schema, to_jsonable, validate
+from femseg.errors import FemsegError, require_range
+from femseg.forms.transport import TransportTerms
+from femseg.kinematics.tumbler import TUMBLER_EPS_DEFAULT, TumblerKinematics
+from femseg.meshes.tumbler import TumblerMesh, build_tumbler_mesh
+from femseg.mixture import Mixture, discretise, make_distribution
+from femseg.output import FieldWriter, OutputDir, Summary, new_figure
+from femseg.progress import Progress
+from femseg.segregation import DensitySegregation, SizeSegregation
+from femseg.species import PicardOptions, SpeciesIntegrals, SpeciesSystem
+from femseg.timestepping import CheckpointPolicy, StepControl, TimeStepper
+
+__all__ = [
+    "SCHEMA",
+    "TumblerModel",
+    "TumblerProblem",
+    "build_model",
+    "evaluate_at_points",
+    "layer_bottom_on_line",
+    "radial_line",
+    "rmsd",
+    "run",
+    "steady_change",
+    "stream_function",
+]
+
+SCHEMA = Section(
+    "tumbler",
+    Section(
+        "tumbler",
+        Field("radius", float, default=75.0, units="mm", lo=0.0, lo_open=True, doc="R"),
+        Field("thickness", float, default=15.0, units="mm", lo=0.0, lo_open=True,
+              doc="gap T of the quasi-2D tumbler (reported only)"),
+        Field("omega", float, default=0.25, units="rad/s", lo=0.0, lo_open=True,
+              doc="rotation rate"),
+        Field("eps", float, default=TUMBLER_EPS_DEFAULT, lo=0.0, hi=0.5, lo_open=True,
+              doc="delta0/R (ignored if delta0 is given)"),
+        Field("delta0", float, required=False, units="mm", lo=0.0, lo_open=True,
+              doc="maximum layer thickness"),
+        doc="geometry and kinematics (App. F)",
+    ),
+    Section(
+        "mixture",
+        Field("property", str, default="size", choices=("size", "density")),
+        Field("distribution", str, default="uniform",
+              choices=("uniform", "triangular", "lognormal", "discrete"),
+              doc="pdf c(a~) (table 3.1) or discrete species"),
+        Field("a_min", float, default=0.5, lo=0.0, lo_open=True, doc="smallest a~"),
+        Field("a_max", float, default=1.5, lo=0.0, lo_open=True, doc="largest a~"),
+        Field("d0", float, default=2.0, units="mm", lo=0.0, lo_open=True,
+              doc="size reference: a~ = diameter/d0"),
+        Field("rho0", float, default=1000.0, units="kg/m^3", lo=0.0, lo_open=True,
+              doc="density reference: a~ = rho/rho0"),
+        Field("d", float, default=2.0, units="mm", lo=0.0, lo_open=True,
+              doc="common diameter of a density mixture (eq. 3.12)"),
+        Field("mu", float, default=0.0, doc="log-normal mean of ln a~"),
+        Field("sigma", float, default=0.3, lo=0.0, lo_open=True, doc="log-normal width"),
+        Field("mode", float, required=False, doc="triangular peak (default: mid-range)"),
+        Field("rule", str, default="midpoint", choices=("midpoint", "gauss", "composite_gauss")),
+        Field("d_alpha", float, default=0.05, lo=0.0, lo_open=True,
+              doc="midpoint class width in a~ (seed: 0.05)"),
+        Field("n_nodes", int, default=8, lo=2, hi=200, doc="Gauss nodes (per piece)"),
+        Field("values", list[float], required=False, lo=0.0, lo_open=True,
+              doc="discrete species a~ (distribution = discrete)"),
+        Field("fractions", list[float], required=False, lo=0.0, hi=1.0,
+              doc="discrete volume fractions (default equal)"),
+        doc="initially well-mixed mixture",
+    ),
+    Section(
+        "segregation",
+        Field("B", float, default=0.26, lo=0.0, lo_open=True, doc="eq. 3.3"),
+        Field("C_D", float, default=0.081, lo=0.0, lo_open=True, doc="eq. 3.12"),
+        Field("enabled", bool, default=True, doc="false: pure advection-diffusion"),
+    ),
+    Section(
+        "diffusion",
+        Field("D", float, required=False, units="mm^2/s", lo=0.0,
+              doc="constant D (default: eq. 5.5 with the mean layer shear rate)"),
+        Field("C", float, default=0.1, lo=0.0, lo_open=True, doc="constant of eq. 5.5"),
+        Field("direction", str, default="normal", choices=("normal", "isotropic")),
+    ),
+    Section(
+        "numerics",
+        Field("h_layer", float, default=0.01, lo=0.001, hi=0.2, doc="cell size in the layer"),
+        Field("h_bed", float, default=0.01, lo=0.001, hi=0.5, doc="cell size in the bed"),
+        Field("scheme", str, default="cn", choices=("cn", "euler", "bdf2")),
+        Field("dt", float, default=0.001, lo=0.0, hi=1.0, lo_open=True,
+              doc="step in t~ = omega t (initial step if adaptive)"),
+        Field("adaptive", bool, default=False, doc="step doubling to meet tol"),
+        Field("tol", float, default=1e-3, lo=0.0, lo_open=True,
+              doc="target error of the final state, adaptive only"),
+        Field("error_norm", str, default="rms", choices=("rms", "max"),
+              doc="norm of the adaptive error estimate over dofs and species"),
+        Field("supg", str, default="bulk", choices=("bulk", "full", "off")),
+        Field("picard_tol", float, default=1e-8, lo=0.0, lo_open=True),
+        Field("picard_max", int, default=50, lo=1),
+        Field("quadrature_degree", int, default=2, lo=1, hi=8),
+    ),
+    Section(
+        "run",
+        Field("rotations", list[float], default=[0.0, 0.25, 0.5, 1.0], lo=0.0,
+              doc="output times in rotations"),
+        Field("until_steady", bool, default=True,
+              doc="keep rotating until the steady state is detected (or max_rotations)"),
+        Field("max_rotations", float, default=10.0, lo=0.0, lo_open=True),
+        Field("steady_tol", float, default=1e-2, lo=0.0, lo_open=True,
+              doc="relative change of <a~> per rotation"),
+        Field("checkpoint_every", int, default=200, lo=1, doc="steps between checkpoints"),
+        Field("line_points", int, default=201, lo=2, hi=100000),
+    ),
+    Section(
+        "data",
+        Field("rotation", float, lo=0.0, doc="rotation of the data set"),
+        Field("r", list[float], lo=0.0, hi=1.0, doc="r~ along the 45 deg line"),
+        Field("value", list[float], doc="<a~> data (e.g. DEM)"),
+        many=True,
+        doc="data points for the RMSD in the bed (sec. 3.4)",
+    ),
+    OUTPUTS,
+)
+register_schema("tumbler", SCHEMA)
+
+TWO_PI = 2.0 * math.pi
+
+
+# -- geometry utilities -----------------------------------------------------------------------
+def radial_line(n: int, *, r_max: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+    """Points r (cos -45 deg, sin -45 deg), 0 <= r <= r_max: the line of fig. 3.7.
+
+    Returns:
+        ``(r, points)`` with ``points`` of shape ``(n, 3)``.
+    """
+    r = np.linspace(0.0, r_max, n)
+    points = np.zeros((n, 3))
+    points[:, 0] = r / math.sqrt(2.0)
+    points[:, 1] = -r / math.sqrt(2.0)
+    return r, points
+
+
+def layer_bottom_on_line(eps: float) -> float:
+    """r~ where the 45 deg line crosses the layer bottom: r sin45 = eps sqrt(1 - r^2 cos^2 45).
+
+    Squaring, r^2/2 = eps^2 (1 - r^2/2), so r = eps sqrt(2/(1 + eps^2)).
+    """
+    eps = require_range("eps", eps, 0.0, 1.0, lo_open=True, hi_open=True)
+    return eps * math.sqrt(2.0 / (1.0 + eps**2))
+
+
+def rmsd(r_model: np.ndarray, a_model: np.ndarray, r_data: np.ndarray, a_data: np.ndarray, *,
+         r_min: float = 0.0) -> float:
+    """Root-mean-square deviation sqrt(sum_j (a_t - a_s)^2 / n) over data with r > r_min (sec. 3.4).
+
+    The model profile is interpolated linearly to the data positions; ``r_min`` is the layer
+    bottom on the line when only the fixed bed is compared, as in the seed.
+
+    Raises:
+        FemsegError: mismatched data, or no data point beyond ``r_min``.
+    """
+    r_data, a_data = np.asarray(r_data, float), np.asarray(a_data, float)
+    if r_data.shape != a_data.shape or r_data.ndim != 1:
+        raise FemsegError("data", f"{r_data.size} positions for {a_data.size} values",
+                          "equally many r and value entries")
+    keep = r_data > r_min
+    if not keep.any():
+        raise FemsegError("data.r", f"no point beyond the layer bottom r = {r_min:.4g}",
+                          f"data points with {r_min:.4g} < r <= 1")
+    theory = np.interp(r_data[keep], r_model, a_model)
+    return float(np.sqrt(np.mean((theory - a_data[keep]) ** 2)))
+
+
+def evaluate_at_points(
+    f: fem.Function, points: np.ndarray, *, tree: geometry.BoundingBoxTree | None = None
+) -> np.ndarray:
+    """Values of a scalar Function at ``points`` (n, 3) on every rank; NaN outside the mesh.
+
+    Each rank evaluates the points in its owned cells; the results are summed over ranks and
+    divided by the number of ranks that found each point (a point on a partition boundary is
+    found twice with equal values). ``tree``: a cached bounding-box tree of the owned cells.
+    """
+    msh = f.function_space.mesh
+    tdim = msh.topology.dim
+    n_owned = msh.topology.index_map(tdim).size_local
+    if tree is None:
+        tree = geometry.bb_tree(msh, tdim, entities=np.arange(n_owned, dtype=np.int32))
+    candidates = geometry.compute_collisions_points(tree, points)
+    colliding = geometry.compute_colliding_cells(msh, candidates, points)
+    index, cells = [], []
+    for i in range(points.shape[0]):
+        links = colliding.links(i)
+        if links.size:
+            index.append(i)
+            cells.append(links[0])
+    values = np.zeros(points.shape[0])
+    found = np.zeros(points.shape[0])
+    if index:
+        found_values = f.eval(points[index], np.asarray(cells, dtype=np.int32))
+        values[index] = np.reshape(found_values, (len(index), -1))[:, 0]
+        found[index] = 1.0
+    total = np.zeros_like(values)
+    count = np.zeros_like(found)
+    msh.comm.Allreduce(values, total, op=MPI.SUM)
+    msh.comm.Allreduce(found, count, op=MPI.SUM)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(count > 0, total / np.maximum(count, 1.0), np.nan)
+
+
+def steady_change(a_new: fem.Function, a_old: fem.Function, a_initial: float) -> float:
+    """Relative change ||a_new - a_old||_L2 / ||a_new - a_initial||_L2 of <a~> over one rotation."""
+    comm = a_new.function_space.mesh.comm
+    diff = fem.assemble_scalar(fem.form((a_new - a_old) ** 2 * ufl.dx))
+    ref = fem.assemble_scalar(fem.form((a_new - a_initial) ** 2 * ufl.dx))
+    diff, ref = comm.allreduce(diff, op=MPI.SUM), comm.allreduce(ref, op=MPI.SUM)
+    return math.sqrt(diff / ref) if ref > 0.0 else math.inf
+
+
+# -- model ------------------------------------------------------------------------------------
+@dataclass(frozen=True, slots=True, kw_only=True)
+class TumblerModel:
+    """The dimensionless tumbler problem (eq. 3.11 as re-derived in the module docstring).
+
+    Attributes:
+        kinematics: eqs. (F.1)-(F.5) with eps = delta0/R.
+        a: dimensionless species values a~ (the quantity averaged in <a~>).
+        fractions: initial (well-mixed) volume fractions.
+        segregation: (n, n) dimensionless matrix S_ij/R (w_p~ = gamma~ sum_j S~_ij c_j).
+        diffusivity: D~ = D/(omega R^2) in the layer.
+        direction: ``"normal"`` (d2/dz~2 only, eq. 3.11) or ``"isotropic"``.
+        groups: dimensional inputs and derived groups for the summary.
+    """
+
+    kinematics: TumblerKinematics
+    a: np.ndarray
+    fractions: np.ndarray
+    segregation: np.ndarray
+    diffusivity: float
+    direction: str = "normal"
+    groups: dict[str, Any]
+
+    @property
+    def n(self) -> int:
+        """Number of species."""
+        return int(self.a.size)
+
+
+def _scoped(prefix: str, error: FemsegError) -> FemsegError:
+    message = str(error).split(": ", 1)[-1].split(" (allowed:")[0]
+    return FemsegError(f"{prefix}.{error.field}", message, error.allowed)
+
+
+def _mixture(m: Params) -> Mixture:
+    ref = m.d0 if m.property == "size" else m.rho0
+    try:
+        if m.distribution == "discrete":
+            if m["values"] is None:
+                raise FemsegError("values", "required for distribution = discrete",
+                                  "a list of a~ values")
+            return Mixture.discrete(np.asarray(m["values"]) * ref, m.fractions, property=m.property,
+                                    d0=ref)
+        params: dict[str, Any] = {"a_min": m.a_min, "a_max": m.a_max, "d0": ref,
+                                  "property": m.property}
+        if m.distribution == "lognormal":
+            params.update(mu=m.mu, sigma=m.sigma)
+        elif m.distribution == "triangular" and m.mode is not None:
+            params["mode"] = m.mode
+        dist = make_distribution(m.distribution, **params)
+        if m.rule == "midpoint":
+            return discretise(dist, rule="midpoint", d_alpha=m.d_alpha)
+        return discretise(dist, rule=m.rule, n=m.n_nodes)
+    except FemsegError as err:
+        raise _scoped("mixture", err) from None
+
+
+def build_model(config: Mapping[str, Any]) -> TumblerModel:
+    """Mixture, segregation matrix and tumbler groups from validated scene parameters.
+
+    Raises:
+        FemsegError: naming the scene-file key (e.g. ``tumbler.delta0``, ``mixture.values``).
+    """
+    p = config if isinstance(config, Params) else validate(config, SCHEMA)
+    tb, m, s, d = p.tumbler, p.mixture, p.segregation, p.diffusion
+    R = tb.radius
+    if tb.delta0 is not None:
+        if tb.delta0 >= 0.5 * R:
+            raise FemsegError("tumbler.delta0", f"got {tb.delta0:g} mm", f"(0, {0.5 * R:g}) mm")
+        eps = tb.delta0 / R
+    else:
+        eps = tb.eps
+    kin = TumblerKinematics(eps=eps)
+    mix = _mixture(m)
+    if mix.n < 2:
+        raise FemsegError("mixture", "a single species does not segregate", "two or more species")
+    if m.property == "size":
+        S = SizeSegregation(B=s.B).matrix(mix.values, allow_extrapolation=True, field="mixture")
+        d_bar = mix.mean()
+    else:
+        S = DensitySegregation(d=m.d, C_D=s.C_D).matrix(mix.values, allow_extrapolation=True,
+                                                        field="mixture")
+        d_bar = m.d
+    if not s.enabled:
+        S = np.zeros_like(S)
+    gamma = kin.mean_shear_rate(omega=tb.omega)
+    D = groups.diffusion_from_shear(gamma, d_bar, C_D=d.C) if d.D is None else d.D
+    D_tilde = D / (tb.omega * R**2)
+    info = {
+        "eps": eps, "delta0_mm": eps * R, "radius_mm": R, "thickness_mm": tb.thickness,
+        "omega_rad_s": tb.omega, "froude": groups.froude_tumbler(tb.omega, R),
+        "layer_shear_rate_1_s": gamma, "layer_shear_rate_tilde": kin.layer_shear,
+        "mean_diameter_mm": d_bar, "D_mm2_s": D, "D_source": "eq. 5.5" if d.D is None else "input",
+        "D_tilde": D_tilde, "segregation_tilde_max": float(np.abs(S).max() / R),
+        "layer_peclet": float(kin.layer_shear * np.abs(S).max() / R * eps / max(D_tilde, 1e-300)),
+        "layer_bottom_on_line": layer_bottom_on_line(eps),
+        "rotation_period_tilde": TWO_PI,
+    }
+    return TumblerModel(kinematics=kin, a=mix.normalised_values(), fractions=mix.fractions,
+                        segregation=S / R, diffusivity=D_tilde, direction=d.direction,
+                        groups=info)
+
+
+def stream_function(tmesh: TumblerMesh, kin: TumblerKinematics) -> fem.Function:
+    """P2 stream function psi of (F.1)-(F.5), zero on the boundary (see the module docstring)."""
+    msh = tmesh.mesh
+    P2 = fem.functionspace(msh, ("Lagrange", 2))
+    psi = fem.Function(P2, name="psi")
+    X = ufl.SpatialCoordinate(msh)
+    eps, A = kin.eps, kin.layer_shear
+    root = ufl.sqrt(ufl.max_value(1.0 - X[0] ** 2, 0.0))
+    points = P2.element.interpolation_points
+    layer = fem.Expression(A * (0.5 * X[1] ** 2 + eps * root * X[1]), points)
+    bed = fem.Expression(0.5 * (X[0] ** 2 + X[1] ** 2 - 1.0), points)
+    psi.interpolate(bed, cells0=tmesh.cells("bed"))
+    psi.interpolate(layer, cells0=tmesh.cells("layer"))
+    boundary = dmesh.exterior_facet_indices(msh.topology)
+    psi.x.array[fem.locate_dofs_topological(P2, 1, boundary)] = 0.0
+    psi.x.scatter_forward()
+    return psi
+
+
+class TumblerProblem:
+    """Mesh, velocity, species system and diagnostics of one tumbler run.
+
+    Args:
+        model: the dimensionless problem.
+        h_layer, h_bed: cell sizes (units of R).
+        scheme: ``"cn"``, ``"euler"`` or ``"bdf2"``.
+        dt: initial or fixed step in t~.
+        supg: SUPG mode of the core form (``"bulk"`` keeps sum c = 1).
+        picard: Picard options.
+        quadrature_degree: explicit quadrature degree.
+        comm: communicator.
+    """
+
+    def __init__(self, model: TumblerModel, *, h_layer: float, h_bed: float, scheme: str = "cn",
+                 dt: float = 1e-3, supg: str = "bulk", picard: PicardOptions = PicardOptions(),
+                 quadrature_degree: int = 2, comm: MPI.Comm = MPI.COMM_WORLD) -> None:
+        kin = model.kinematics
+        if h_layer > kin.eps:
+            raise FemsegError("numerics.h_layer", f"got {h_layer:g}, thicker than the layer",
+                              f"(0, eps = {kin.eps:g}]")
+        h_bed = max(h_bed, h_layer)
+        self.model = model
+        self.tmesh = build_tumbler_mesh(eps=kin.eps, h_bed=h_bed, h_layer=h_layer, comm=comm)
+        msh = self.tmesh.mesh
+        self.mesh = msh
+        self.comm = msh.comm
+        self.h_bed = h_bed
+        self.V = fem.functionspace(msh, ("Lagrange", 1))
+        Q = fem.functionspace(msh, ("DG", 0))
+        self.chi = fem.Function(Q, name="layer")
+        self.chi.x.array[self.tmesh.cells("layer")] = 1.0
+        self.psi = stream_function(self.tmesh, kin)
+        self.velocity = ufl.as_vector((self.psi.dx(1), -self.psi.dx(0)))
+        diffusivity = fem.Function(Q, name="D")
+        diffusivity.x.array[:] = model.diffusivity * self.chi.x.array
+        terms = TransportTerms(
+            velocity=self.velocity, shear_rate=fem.Constant(msh, kin.layer_shear),
+            normal=ufl.as_vector((0.0, 1.0)), diffusivity=diffusivity,
+            diffusion=model.direction, layer_indicator=self.chi, dx=ufl.dx(domain=msh),
+            ds=ufl.ds(domain=msh), supg=supg,
+        )
+        self.system = SpeciesSystem(
+            self.V, terms, segregation=model.segregation, scheme=scheme,
+            dt=fem.Constant(msh, dt), picard=picard, quadrature_degree=quadrature_degree,
+            prefix="tumbler",
+        )
+        self.integrals = SpeciesIntegrals(self.system, facets={})
+        self.mean = fem.Function(self.V, name="mean_a")
+        self._tree: geometry.BoundingBoxTree | None = None
+
+    @property
+    def dofs(self) -> int:
+        """Global number of P1 dofs (per species)."""
+        return self.V.dofmap.index_map.size_global
+
+    @property
+    def cells(self) -> int:
+        """Global number of triangles."""
+        return self.mesh.topology.index_map(2).size_global
+
+    def well_mixed(self) -> np.ndarray:
+        """The initial state c_i = f_i everywhere, shape ``(n_local_dofs, n)``."""
+        return np.tile(self.model.fractions, (self.system.n_local, 1))
+
+    def mean_property(self, C: np.ndarray) -> fem.Function:
+        """<a~> = sum_i c_i a~_i / sum_i c_i in ``self.mean`` (returned)."""
+        self.mean.x.array[:] = (C @ self.model.a) / C.sum(axis=1)
+        return self.mean
+
+    def profile(self, C: np.ndarray, n_points: int) -> tuple[np.ndarray, np.ndarray]:
+        """(r, values) of <a~> and each c_i along the 45 deg line (fig. 3.7); values (n_pts, 1+n).
+
+        The line stops h_bed^2/4 short of r = 1 (the polygonal wall lies inside the circle).
+        """
+        r, points = radial_line(n_points, r_max=1.0 - 0.25 * self.h_bed**2)
+        if self._tree is None:
+            n_owned = self.mesh.topology.index_map(2).size_local
+            self._tree = geometry.bb_tree(self.mesh, 2, entities=np.arange(n_owned, dtype=np.int32))
+        columns = [evaluate_at_points(self.mean_property(C), points, tree=self._tree)]
+        c = fem.Function(self.V)
+        for i in range(self.model.n):
+            c.x.array[:] = C[:, i]
+            columns.append(evaluate_at_points(c, points, tree=self._tree))
+        return r, np.column_stack(columns)
+
+
+# -- the scene --------------------------------------------------------------------------------
+def _config_hash(p: Params) -> str:
+    relevant = {k: v for k, v in to_jsonable(p).items() if k not in ("outputs", "data")}
+    return hashlib.sha256(json.dumps(relevant, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def _label(rotation: float) -> str:
+    return f"{rotation:g}"
+
+
+def _map_figure(problem: TumblerProblem, out: OutputDir, rotation: float) -> None:
+    V, comm = problem.V, problem.comm
+    n_owned = V.dofmap.index_map.size_local
+    xz = comm.gather(V.tabulate_dof_coordinates()[:n_owned, :2], root=0)
+    vals = comm.gather(problem.mean.x.array[:n_owned].copy(), root=0)
+    fig = new_figure(figsize=(6.0, 3.4))
+    if comm.rank == 0:
+        xz, vals = np.concatenate(xz), np.concatenate(vals)
+        ax = fig.add_subplot()
+        art = ax.tripcolor(xz[:, 0], xz[:, 1], vals, shading="gouraud", cmap="viridis")
+        fig.colorbar(art, ax=ax, label="<a~>")
+        x = np.linspace(-1.0, 1.0, 201)
+        ax.plot(x, -problem.model.kinematics.layer_thickness(x), "w-", lw=0.8)
+        ax.plot([0.0, math.sqrt(0.5)], [0.0, -math.sqrt(0.5)], "w--", lw=0.8)
+        ax.set_aspect("equal")
+        ax.set_xlabel("x~")
+        ax.set_ylabel("z~")
+        ax.set_title(f"<a~> after {rotation:g} rotations")
+    out.save_figure(f"maps/rot_{_label(rotation)}.png", fig)
+
+
+def _profile_figure(profiles: dict[str, dict], r_layer: float, out: OutputDir, data) -> None:
+    fig = new_figure(figsize=(5.0, 3.6))
+    ax = fig.add_subplot()
+    for label, prof in profiles.items():
+        ax.plot(prof["r"], prof["mean"], label=f"{label} rot")
+    for entry in data:
+        ax.plot(entry.r, entry.value, "o", mfc="none", label=f"data {entry.rotation:g} rot")
+    ax.axvline(r_layer, color="r", ls="--", lw=0.8)
+    ax.set_xlabel("r~ (45 deg below the surface)")
+    ax.set_ylabel("<a~>")
+    ax.legend(fontsize=7)
+    out.save_figure("profiles.png", fig)
+
+
+def run(config: Mapping[str, Any], out: OutputDir, *, comm: MPI.Comm, quiet: bool = False,
+        resume: bool = False) -> dict[str, Any]:
+    """Run the tumbler scene and write its outputs into ``out`` (see the module docstring).
+
+    Args:
+        config: validated ``tumbler`` parameters (or a raw table, validated here).
+        out: the run's output directory.
+        comm: communicator of the run.
+        quiet: no progress bar.
+        resume: continue from the newest checkpoint in ``out/checkpoint`` (same configuration).
+
+    Returns:
+        The summary dictionary (also written to ``summary.json``).
+    """
+    p = config if isinstance(config, Params) else validate(config, SCHEMA)
+    start = time.perf_counter()
+    model = build_model(p)
+    nm, rn = p.numerics, p.run
+    problem = TumblerProblem(
+        model, h_layer=nm.h_layer, h_bed=nm.h_bed, scheme=nm.scheme, dt=nm.dt, supg=nm.supg,
+        picard=PicardOptions(tol=nm.picard_tol, max_iterations=nm.picard_max),
+        quadrature_degree=nm.quadrature_degree, comm=comm,
+    )
+    system = problem.system
+    system.set_state(problem.well_mixed())
+    mass0 = problem.integrals.mass(system.C)
+    a0 = float(model.fractions @ model.a)
+    r_layer = layer_bottom_on_line(model.kinematics.eps)
+
+    requested = sorted(set(rn.rotations))
+    last = max(requested) if requested else 0.0
+    t_end = TWO_PI * (max(rn.max_rotations, last) if rn.until_steady else last)
+    full_turns = [float(k) for k in range(1, math.floor(t_end / TWO_PI + 1e-9) + 1)]
+    rotations = sorted(set(requested) | (set(full_turns) if rn.until_steady else set()))
+    outputs = [TWO_PI * rot for rot in rotations]
+
+    previous = fem.Function(problem.V)
+    previous.x.array[:] = a0
+    state: dict[str, Any] = {"profiles": {}, "changes": [], "steady_rotation": None,
+                             "sum_drift": 0.0, "c_min": 1.0, "c_max": 0.0, "rmsd": []}
+    summary = Summary(out)
+    summary.set(scene="tumbler", inputs=to_jsonable(p), groups=model.groups,
+                species={"n": model.n, "a": model.a, "fractions": model.fractions},
+                mesh={"cells": problem.cells, "dofs_per_species": problem.dofs,
+                      "dofs_total": problem.dofs * model.n, "h_layer": nm.h_layer,
+                      "h_bed": problem.h_bed},
+                resumed=False)
+    summary.flush()
+
+    def on_output(k: int, t: float, stepper: TimeStepper) -> bool:
+        rotation = rotations[k]
+        C = system.C_old
+        lo, hi = system.bounds(C)
+        state.update(sum_drift=max(state["sum_drift"], system.sum_drift(C)),
+                     c_min=min(state["c_min"], lo), c_max=max(state["c_max"], hi))
+        if rotation in requested:
+            r, values = problem.profile(C, rn.line_points)
+            label = _label(rotation)
+            state["profiles"][label] = {"r": r.tolist(), "mean": values[:, 0].tolist()}
+            if p.outputs.profiles:
+                header = ["r", "mean_a", "in_layer"] + [f"c{i}" for i in range(model.n)]
+                out.write_csv(f"profiles/line_rot_{label}.csv", header,
+                              np.column_stack([r, values[:, 0], r < r_layer, values[:, 1:]]))
+            for entry in p.data:
+                if abs(entry.rotation - rotation) < 1e-12:
+                    state["rmsd"].append({"rotation": rotation, "rmsd_bed": rmsd(
+                        r, values[:, 0], entry.r, entry.value, r_min=r_layer)})
+            problem.mean_property(C)
+            if p.outputs.figures:
+                _map_figure(problem, out, rotation)
+            if p.outputs.fields:
+                with FieldWriter(comm, out.file(f"fields/rot_{label}.bp"), [problem.mean],
+                                 moving_mesh=False) as writer:
+                    writer.write(t)
+        stop = False
+        if rn.until_steady and rotation in full_turns:
+            change = steady_change(problem.mean_property(C), previous, a0)
+            previous.x.array[:] = problem.mean.x.array
+            state["changes"].append({"rotation": rotation, "relative_change": change})
+            if change < rn.steady_tol and state["steady_rotation"] is None:
+                state["steady_rotation"] = rotation
+            stop = state["steady_rotation"] is not None and rotation >= last
+        summary.set(progress={"rotation": rotation, **stepper.counters})
+        summary.flush()
+        bar.update(rotation=f"{rotation:g}")
+        return stop
+
+    def get_state():
+        return {"previous_mean": previous.x.array}, state
+
+    def set_state(arrays, meta):
+        previous.x.array[:] = arrays["previous_mean"]
+        state.clear()
+        state.update(meta)
+
+    control = StepControl(scheme=nm.scheme, dt=nm.dt, adaptive=nm.adaptive, tol=nm.tol,
+                          norm=nm.error_norm)
+    policy = CheckpointPolicy(directory=Path(out.file("checkpoint")), every=rn.checkpoint_every,
+                              config_hash=_config_hash(p))
+    stepper = TimeStepper(system, control, checkpoint=policy, state_getter=get_state,
+                          state_setter=set_state)
+    try:
+        with Progress(len(outputs), comm=comm, enabled=False if quiet else None,
+                      label="tumbler") as bar:
+            stats = stepper.run(t_end, outputs=outputs, on_output=on_output, resume=resume)
+        mass = problem.integrals.mass(system.C_old)
+        relative = np.abs(mass - mass0) / np.abs(mass0)
+        if p.outputs.figures and state["profiles"]:
+            _profile_figure(state["profiles"], r_layer, out, p.data)
+        summary.data.pop("progress", None)
+        summary.complete(
+            resumed=stats["resumed_from"] is not None,
+            run_time_s=time.perf_counter() - start,
+            time={"t_end": stats["t"], "rotations": stats["t"] / TWO_PI},
+            solver={"scheme": nm.scheme, "adaptive": nm.adaptive, "dt": nm.dt, **stats},
+            conservation={"relative_mass_error": relative, "worst": float(relative.max())},
+            concentration={"min": state["c_min"], "max": state["c_max"]},
+            sum_drift=state["sum_drift"],
+            steady={"detected": state["steady_rotation"] is not None,
+                    "rotation": state["steady_rotation"], "tol": rn.steady_tol,
+                    "changes": state["changes"]},
+            profiles_rotations=list(state["profiles"]),
+            rmsd=state["rmsd"],
+            layer_bottom_on_line=r_layer,
+        )
+    except BaseException as err:
+        summary.fail(err)
+        raise
+    return summary.data

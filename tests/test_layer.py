@@ -1,0 +1,170 @@
+"""Steady flowing-layer solvers: marching vs 2-D, budgets, analytic profile, resolution guard."""
+
+import dolfinx_solver  # noqa: F401  (must precede dolfinx)
+
+import numpy as np
+import pytest
+from scipy.integrate import quad
+from scipy.optimize import brentq
+
+from femseg.errors import FemsegError
+from femseg.kinematics.heap import BoundedHeapKinematics
+from femseg.scenes.layer import LayerKinematics, march_layer, required_cells, solve_layer_2d
+
+BETA = 1.37
+BAGNOLD = LayerKinematics(
+    u=lambda x, z: (BETA + 1) / (2 * BETA) * (1 - (1 - z) ** BETA),
+    gamma=lambda x, z: (BETA + 1) / 2 * (1 - z) ** (BETA - 1),
+)
+LINEAR = LayerKinematics(u=lambda x, z: z, gamma=lambda x, z: np.ones_like(z))
+SIZES = np.array([2.0, 3.2, 5.0])
+_S = 0.26 * np.minimum.outer(SIZES, SIZES) * np.log(SIZES[:, None] / SIZES[None, :])
+KAPPA = _S / _S[-1, 0]  # eq. (2.14): kappa_ij = S_ij / S_ls
+PE = 2 * 3400 * _S[-1, 0] / (22 * 5.1)  # fig. 2.4: Pe = 29
+
+
+def mixed(n):
+    return lambda z: np.full((n, z.size), 1.0 / n)
+
+
+def test_march_and_2d_agree_and_converge_together():
+    """CN marching and 2-D P1 (both second order in x) differ by O(h^2) at matched h."""
+    diffs = []
+    for nz, nx in [(20, 40), (40, 80)]:
+        m = march_layer(BAGNOLD, segregation=KAPPA, peclet=PE, inlet=mixed(3), n_cells=nz,
+                        dx=1.0 / nx, scheme="cn")
+        s = solve_layer_2d(BAGNOLD, segregation=KAPPA, peclet=PE, inlet=mixed(3), nx=nx, nz=nz,
+                           guess="mixed")
+        assert m.c.shape == s.c.shape == (nx + 1, nz + 1, 3)
+        for sol in (m, s):
+            assert np.all(sol.conservation_error < 1e-8)
+            assert sol.sum_drift < 1e-8
+        assert s.picard_iterations[0] < 60
+        diffs.append(np.abs(m.c - s.c)[m.x >= 0.1 - 1e-12].max())
+    # the same fixed point from the marching solution as the initial Picard iterate
+    warm = solve_layer_2d(BAGNOLD, segregation=KAPPA, peclet=PE, inlet=mixed(3), nx=nx, nz=nz,
+                          guess=m)
+    assert np.abs(warm.c - s.c).max() < 1e-8
+    assert diffs[1] < 0.01
+    assert diffs[0] / diffs[1] > 3.0
+
+
+def test_euler_marching_is_first_order_in_dx():
+    """Backward Euler in x: halving dx halves the change against a CN reference."""
+    ref = march_layer(BAGNOLD, segregation=KAPPA, peclet=PE, inlet=mixed(3), n_cells=40,
+                      dx=1 / 400, scheme="cn", stations=[0.5])
+    errors = [np.abs(march_layer(BAGNOLD, segregation=KAPPA, peclet=PE, inlet=mixed(3),
+                                 n_cells=40, dx=dx, stations=[0.5]).c[-1] - ref.c[-1]).max()
+              for dx in (1 / 25, 1 / 50)]
+    assert 0.8 < np.log2(errors[0] / errors[1]) < 1.3
+
+
+def test_march_streamwise_flux_constant_on_a_wall_bottom():
+    """Chute (no deposition): int u~ c_i dz~ is the same at every station."""
+    m = march_layer(BAGNOLD, segregation=KAPPA, peclet=PE, inlet=mixed(3), n_cells=40, dx=0.02,
+                    stations=np.linspace(0.0, 1.0, 11))
+    assert m.x.size == 11
+    drift = np.abs(m.streamwise_flux - m.streamwise_flux[0]).max()
+    assert drift < 1e-10
+    # large (last) species enriched at the free surface, small at the bottom at x~ = 0.7
+    c = m.at(0.7)
+    assert c[-1, 2] > 0.5 and c[0, 0] > 0.5
+
+
+def _logistic_shift(lam, c0):
+    """ln A of c_s = 1/(1 + A e^(lam z)) with int_0^1 z c_s dz = c0/2 (streamwise flux, u~ = z~)."""
+    return brentq(lambda la: quad(lambda z: z / (1 + np.exp(la + lam * z)), 0, 1)[0] - c0 / 2,
+                  -60, 60)
+
+
+def test_fully_developed_bidisperse_profile_is_logistic():
+    """Far downstream the linear-profile chute reaches c_s = 1/(1 + A e^(kappa gamma Pe z)).
+
+    The conserved quantity is the streamwise flux int u~ c dz~ (u~ = z~), which fixes A.
+    """
+    S = np.array([[0.0, -1.0], [1.0, 0.0]])  # species 0 small, 1 large, kappa_ls = 1
+    pe = 10.0
+    log_a = _logistic_shift(pe, 0.5)
+    errors = []
+    for n in (25, 50):
+        m = march_layer(LINEAR, segregation=S, peclet=pe, inlet=mixed(2), n_cells=n, dx=0.05,
+                        x_range=(0.0, 5.0), stations=[5.0])
+        exact = 1.0 / (1.0 + np.exp(log_a + pe * m.z))
+        errors.append(np.abs(m.c[-1][:, 0] - exact).max())
+    assert errors[1] < 1e-3
+    assert np.log2(errors[0] / errors[1]) > 1.8
+
+
+@pytest.mark.parametrize("scheme", ["euler", "cn"])
+def test_heap_deposition_budget_closes_on_both_paths(scheme):
+    """Bottom outflow (w~ < 0): inflow = deposited + outflow for each species, both paths."""
+    heap = BoundedHeapKinematics(k=2.3)
+    kin = LayerKinematics(u=lambda x, z: heap.streamwise(z, x=x), w=lambda x, z: heap.normal(z),
+                          gamma=lambda x, z: heap.shear(z, x=x))
+    S = 0.5 * np.array([[0.0, -1.0], [1.0, 0.0]])
+    common = dict(segregation=S, peclet=10.0, inlet=mixed(2), x_range=(0.0, 0.8),
+                  z_range=(-1.0, 0.0), bottom="outflow")
+    m = march_layer(kin, n_cells=40, dx=0.01, scheme=scheme, **common)
+    s = solve_layer_2d(kin, nx=40, nz=20, **common)
+    for sol in (m, s):
+        b = sol.budget
+        assert np.all(b["deposited"] > 0.1 * b["inflow"])
+        assert np.all(sol.conservation_error < 1e-8)
+        # sum c = 1 holds only up to the discrete continuity error of the interpolated (u~, w~)
+        assert sol.sum_drift < 5e-3
+    # the deposited rate recorded at each station integrates to the deposited total
+    rate = m.deposition[1:]
+    trapezoid = np.diff(m.x)[:, None] * (0.5 * (rate + m.deposition[:-1]) if scheme == "cn"
+                                         else rate)
+    assert np.allclose(trapezoid.sum(axis=0), m.budget["deposited"],
+                       rtol=0.02 if scheme == "cn" else 1e-12)  # CN starts with Euler steps
+    # large species (1) deposits mostly downstream: its deposition rate grows along x
+    assert m.deposition[-1, 1] / m.deposition[1, 1] > m.deposition[-1, 0] / m.deposition[1, 0]
+
+
+def test_step_inlet_is_nodal_and_conserved():
+    """The inverted inlet (eq. 2.21) is interpolated at nodes: 0/1 values summing to 1."""
+    def inverted(z):
+        cs = (z >= 0.817).astype(float)
+        cm = ((z >= 0.577) & (z < 0.817)).astype(float)
+        return np.vstack([cs, cm, 1.0 - cs - cm])
+
+    m = march_layer(LINEAR, segregation=KAPPA, peclet=100.0, inlet=inverted, n_cells=100,
+                    dx=0.02, stations=[0.0, 0.5])
+    assert set(np.unique(m.c[0])) == {0.0, 1.0}
+    assert np.allclose(m.c[0].sum(axis=1), 1.0)
+    assert np.all(m.conservation_error < 1e-8)
+    assert -1e-3 <= m.bounds[0] and m.bounds[1] <= 1 + 1e-3
+
+
+def test_resolution_guard_names_the_field_and_the_cells_needed():
+    need = required_cells(KAPPA, 1.0, 1000.0, 1.0)
+    assert need == 500
+    with pytest.raises(FemsegError) as err:
+        march_layer(LINEAR, segregation=KAPPA, peclet=1000.0, inlet=mixed(3), n_cells=100, dx=0.1)
+    assert err.value.field == "numerics.n_cells" and "500" in str(err.value)
+    with pytest.raises(FemsegError) as err:
+        solve_layer_2d(LINEAR, segregation=KAPPA, peclet=1000.0, inlet=mixed(3), nx=4, nz=100)
+    assert err.value.field == "numerics.nz"
+
+
+def test_full_supg_runs_under_resolved_or_fails_cleanly():
+    """supg='full' bypasses the guard; the result is bounded or a FemsegError names the cause."""
+    try:
+        m = march_layer(LINEAR, segregation=KAPPA, peclet=1000.0, inlet=mixed(3), n_cells=100,
+                        dx=0.05, supg="full")
+    except FemsegError as err:
+        assert err.field.startswith("numerics")
+    else:
+        assert np.all(np.isfinite(m.c))
+        assert -1e-3 <= m.bounds[0] and m.bounds[1] <= 1 + 1e-3
+
+
+def test_bad_inputs_raise_femseg_errors():
+    with pytest.raises(FemsegError, match="numerics.dx"):
+        march_layer(LINEAR, segregation=KAPPA, peclet=10.0, inlet=mixed(3), n_cells=10, dx=-1.0)
+    with pytest.raises(FemsegError, match="inlet"):
+        march_layer(LINEAR, segregation=KAPPA, peclet=10.0, inlet=mixed(2), n_cells=10, dx=0.1)
+    with pytest.raises(FemsegError, match="numerics.supg"):
+        march_layer(LINEAR, segregation=KAPPA, peclet=10.0, inlet=mixed(3), n_cells=10, dx=0.1,
+                    supg="off")

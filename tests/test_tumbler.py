@@ -1,0 +1,225 @@
+"""Rotating tumbler scene (sec. 3.4, App. F): kinematics on the mesh, conservation, smearing,
+steady-state detection, RMSD and checkpoint/resume — small meshes, serial and 2 ranks."""
+
+import dolfinx_solver  # noqa: F401  (must precede dolfinx)
+
+import json
+import math
+
+import numpy as np
+import pytest
+import ufl
+from dolfinx import fem, la
+from mpi4py import MPI
+
+from femseg import timestepping
+from femseg.config import validate
+from femseg.errors import FemsegError
+from femseg.output import OutputDir
+from femseg.scenes import tumbler
+from femseg.species import PicardOptions
+from femseg.timestepping import StepControl, TimeStepper
+
+COARSE = {"h_layer": 0.05, "h_bed": 0.1}
+BIDISPERSE = {"distribution": "discrete", "values": [0.5, 1.0]}
+
+
+def _model(**sections):
+    return tumbler.build_model(validate(sections, tumbler.SCHEMA))
+
+
+def _problem(model, *, h_layer=0.05, h_bed=0.1, scheme="cn", dt=0.05):
+    return tumbler.TumblerProblem(model, h_layer=h_layer, h_bed=h_bed, scheme=scheme, dt=dt,
+                                  picard=PicardOptions(tol=1e-9))
+
+
+def test_layer_bottom_on_the_radial_line():
+    eps = 0.15
+    r = tumbler.layer_bottom_on_line(eps)
+    x, z = r * math.cos(-math.pi / 4), r * math.sin(-math.pi / 4)
+    assert z == pytest.approx(-eps * math.sqrt(1.0 - x**2), rel=1e-12)
+    _, points = tumbler.radial_line(5)
+    assert np.allclose(np.hypot(points[:, 0], points[:, 1]), np.linspace(0.0, 1.0, 5))
+    assert np.allclose(points[:, 0], -points[:, 1])
+
+
+def test_rmsd_counts_only_bed_points():
+    r_model = np.linspace(0.0, 1.0, 11)
+    a_model = 1.0 + r_model
+    r_data = np.array([0.1, 0.5, 0.9])
+    a_data = np.array([5.0, 1.5 + 0.3, 1.9 - 0.4])  # the layer point (r = 0.1) is ignored
+    assert tumbler.rmsd(r_model, a_model, r_data, a_data, r_min=0.2) == pytest.approx(
+        math.sqrt((0.3**2 + 0.4**2) / 2)
+    )
+    with pytest.raises(FemsegError, match="data.r"):
+        tumbler.rmsd(r_model, a_model, r_data, a_data, r_min=0.95)
+
+
+def test_velocity_is_discretely_divergence_free_and_matches_F5():
+    model = _model(mixture=BIDISPERSE)
+    problem = _problem(model)
+    kin = model.kinematics
+    v = ufl.TestFunction(problem.V)
+    weak_div = fem.assemble_vector(fem.form(ufl.dot(problem.velocity, ufl.grad(v)) * ufl.dx))
+    weak_div.scatter_reverse(la.InsertMode.add)
+    local = np.abs(weak_div.array[: problem.V.dofmap.index_map.size_local]).max(initial=0.0)
+    assert problem.comm.allreduce(local, op=MPI.MAX) < 1e-13
+    # psi jumps by the layer flux (1 - eps^2)/2 between the surface and the layer tip (0, -eps)
+    points = np.array([[0.0, -kin.eps, 0.0], [0.0, -0.6, 0.0], [0.3, -0.05, 0.0]])
+    psi = tumbler.evaluate_at_points(problem.psi, points)
+    assert psi[0] == pytest.approx(-0.5 * (1.0 - kin.eps**2), rel=1e-12)
+    assert psi[1] == pytest.approx(0.5 * (0.6**2 - 1.0), rel=1e-12)  # bed: exact quadratic
+    exact = kin.layer_shear * (0.5 * 0.05**2 - kin.layer_thickness(0.3) * 0.05)
+    assert psi[2] == pytest.approx(exact, rel=0.02)  # P2 interpolant in the layer
+
+
+def test_evaluate_at_points_is_exact_for_linear_data():
+    problem = _problem(_model(mixture=BIDISPERSE))
+    f = fem.Function(problem.V)
+    f.interpolate(lambda x: 2.0 * x[0] - 3.0 * x[1] + 0.5)
+    r, points = tumbler.radial_line(17, r_max=0.99)
+    values = tumbler.evaluate_at_points(f, points)
+    assert np.allclose(values, 2.0 * points[:, 0] - 3.0 * points[:, 1] + 0.5, atol=1e-12)
+    outside = tumbler.evaluate_at_points(f, np.array([[0.0, 0.5, 0.0]]))
+    assert np.isnan(outside[0])
+
+
+def test_conservation_and_sum_over_a_short_run():
+    """Closed domain: int c_i dx conserved to 1e-8 relative; sum_i c_i = 1 within 1e-7."""
+    model = _model(mixture={"distribution": "uniform", "d_alpha": 0.25})
+    problem = _problem(model)
+    system = problem.system
+    system.set_state(problem.well_mixed())
+    mass0 = problem.integrals.mass(system.C)
+    TimeStepper(system, StepControl(scheme="cn", dt=0.05)).run(0.1 * 2 * math.pi)
+    mass = problem.integrals.mass(system.C_old)
+    assert model.n == 4
+    assert np.abs(mass - mass0).max() / mass0.min() < 1e-8
+    assert system.sum_drift(system.C_old) < 1e-7
+    lo, hi = system.bounds(system.C_old)
+    assert lo < model.fractions.min() - 0.05  # segregation happened
+    assert -0.02 < lo and hi < 1.02
+
+
+def _smearing(h_layer, h_bed, dt, scheme="cn"):
+    """Relative L2 change of a banded pattern c(psi) over one rotation (S = 0, D = 0).
+
+    Any function of the stream function is a steady solution of the exact kinematics (the
+    streamlines are closed, with periods of 1.9-3.5 t~ that differ from 2 pi, so a general pattern
+    does not return after a rotation). Its change over a rotation is pure numerical smearing
+    across streamlines: the mixing a user could otherwise mistake for physics.
+    """
+    model = _model(mixture=BIDISPERSE, segregation={"enabled": False}, diffusion={"D": 0.0})
+    problem = _problem(model, h_layer=h_layer, h_bed=h_bed, scheme=scheme, dt=dt)
+    system = problem.system
+    band = fem.Function(problem.V)
+    band.interpolate(fem.Expression(0.5 + 0.4 * ufl.tanh((problem.psi + 0.3) / 0.08),
+                                    problem.V.element.interpolation_points))
+    C0 = np.column_stack([band.x.array, 1.0 - band.x.array])
+    system.set_state(C0)
+    TimeStepper(system, StepControl(scheme=scheme, dt=dt)).run(2 * math.pi)
+    diff = fem.Function(problem.V)
+    diff.x.array[:] = system.C_old[:, 0] - C0[:, 0]
+    comm = problem.comm
+    num = comm.allreduce(fem.assemble_scalar(fem.form(diff**2 * ufl.dx)), op=MPI.SUM)
+    den = comm.allreduce(fem.assemble_scalar(fem.form((band - 0.5) ** 2 * ufl.dx)), op=MPI.SUM)
+    return math.sqrt(num / den)
+
+
+def test_rotation_smearing_decreases_with_mesh_size():
+    coarse = _smearing(0.05, 0.1, 0.1)
+    fine = _smearing(0.025, 0.05, 0.05)
+    # measured 0.212 -> 0.042 (rate ~2.3; the step hardly matters for this steady pattern);
+    # the default settings (h = 0.01, dt = 0.001): see benchmarks/results/tumbler.md
+    assert fine < 0.3 * coarse
+    assert fine < 0.06
+
+
+@pytest.mark.parametrize(
+    ("sections", "field"),
+    [({"numerics": {"h_layer": 0.2, "h_bed": 0.3}}, "numerics.h_layer"),
+     ({"tumbler": {"delta0": "40 mm"}}, "tumbler.delta0"),
+     ({"mixture": {"distribution": "discrete"}}, "mixture.values"),
+     ({"mixture": {"a_min": 2.0, "a_max": 1.0}}, "mixture.a_max")],
+)
+def test_bad_inputs_name_the_field(sections, field, mpi_tmp_path):
+    out = OutputDir.create(mpi_tmp_path / "bad", comm=MPI.COMM_WORLD)
+    with pytest.raises(FemsegError) as info:
+        tumbler.run(sections, out, comm=MPI.COMM_WORLD, quiet=True)
+    assert info.value.field == field
+
+
+def test_density_mixture_heavy_particles_sink():
+    model = _model(mixture={"property": "density", "distribution": "discrete",
+                            "values": [1.0, 2.0], "rho0": "2500 kg/m^3"})
+    # w_p,i = gamma sum_j S_ij c_j is upward-positive: the light species 0 rises
+    assert model.segregation[0, 1] > 0.0
+    assert model.a.tolist() == [1.0, 2.0]
+
+
+def _scene_config(**run):
+    return {"mixture": BIDISPERSE, "numerics": {**COARSE, "dt": 0.1},
+            "run": {"rotations": [0.0, 0.25], "until_steady": False, "checkpoint_every": 5,
+                    "line_points": 21, **run},
+            "outputs": {"fields": False, "figures": False},
+            "data": [{"rotation": 0.25, "r": [0.5, 0.8], "value": [0.7, 0.8]}]}
+
+
+def _final_state(directory):
+    with np.load(sorted((directory / "checkpoint").glob("step_*.npz"))[-1]) as data:
+        return data["C_old"]
+
+
+class _Kill(Exception):
+    pass
+
+
+def test_scene_resume_matches_uninterrupted_run(mpi_tmp_path, monkeypatch):
+    comm = MPI.COMM_WORLD
+    straight = OutputDir.create(mpi_tmp_path / "straight", comm=comm)
+    summary = tumbler.run(_scene_config(), straight, comm=comm, quiet=True)
+    assert summary["status"] == "complete"
+    assert summary["conservation"]["worst"] < 1e-8
+    assert summary["sum_drift"] < 1e-7
+    assert len(summary["rmsd"]) == 1 and 0.0 < summary["rmsd"][0]["rmsd_bed"] < 0.5
+
+    killed = OutputDir.create(mpi_tmp_path / "killed", comm=comm)
+    original = timestepping.TimeStepper._checkpoint
+
+    def checkpoint_then_die(self):
+        original(self)
+        if self.checkpoints_written == 2:
+            raise _Kill
+
+    monkeypatch.setattr(timestepping.TimeStepper, "_checkpoint", checkpoint_then_die)
+    with pytest.raises(_Kill):
+        tumbler.run(_scene_config(), killed, comm=comm, quiet=True)
+    monkeypatch.undo()
+    resumed = tumbler.run(_scene_config(), OutputDir(killed.path, comm), comm=comm, quiet=True,
+                          resume=True)
+    assert resumed["resumed"] and resumed["solver"]["steps"] == summary["solver"]["steps"]
+    assert resumed["rmsd"] == summary["rmsd"]
+    if comm.rank == 0:
+        assert np.abs(_final_state(killed.path) - _final_state(straight.path)).max() < 1e-10
+        profile = (killed.path / "profiles" / "line_rot_0.25.csv").read_text()
+        assert profile == (straight.path / "profiles" / "line_rot_0.25.csv").read_text()
+    with pytest.raises(FemsegError, match="different configuration"):
+        tumbler.run(_scene_config(line_points=11, rotations=[0.0, 0.3]),
+                    OutputDir(killed.path, comm), comm=comm, quiet=True, resume=True)
+
+
+def test_steady_state_is_detected(mpi_tmp_path):
+    comm = MPI.COMM_WORLD
+    out = OutputDir.create(mpi_tmp_path / "steady", comm=comm)
+    config = _scene_config(rotations=[0.0, 1.0], until_steady=True, max_rotations=6,
+                           steady_tol=0.05, checkpoint_every=1000)
+    config["numerics"]["dt"] = 0.2
+    summary = tumbler.run(config, out, comm=comm, quiet=True)
+    changes = [c["relative_change"] for c in summary["steady"]["changes"]]
+    assert summary["steady"]["detected"]
+    assert changes[-1] < 0.05 <= changes[0]
+    assert summary["time"]["rotations"] == pytest.approx(summary["steady"]["rotation"])
+    if comm.rank == 0:
+        on_disk = json.loads((out.path / "summary.json").read_text())
+        assert on_disk["status"] == "complete"
+

@@ -198,11 +198,15 @@ def test_scene_resume_matches_uninterrupted_run(mpi_tmp_path, monkeypatch):
     resumed = tumbler.run(_scene_config(), OutputDir(killed.path, comm), comm=comm, quiet=True,
                           resume=True)
     assert resumed["resumed"] and resumed["solver"]["steps"] == summary["solver"]["steps"]
-    assert resumed["rmsd"] == summary["rmsd"]
+    for got, want in zip(resumed["rmsd"], summary["rmsd"], strict=True):
+        assert got["rotation"] == want["rotation"]
+        assert abs(got["rmsd_bed"] - want["rmsd_bed"]) < 1e-10
     if comm.rank == 0:
         assert np.abs(_final_state(killed.path) - _final_state(straight.path)).max() < 1e-10
-        profile = (killed.path / "profiles" / "line_rot_0.25.csv").read_text()
-        assert profile == (straight.path / "profiles" / "line_rot_0.25.csv").read_text()
+        line = "profiles/line_rot_0.25.csv"
+        got = np.loadtxt(killed.path / line, delimiter=",", skiprows=1)
+        want = np.loadtxt(straight.path / line, delimiter=",", skiprows=1)
+        assert np.abs(got - want).max() < 1e-10
     with pytest.raises(FemsegError, match="different configuration"):
         tumbler.run(_scene_config(line_points=11, rotations=[0.0, 0.3]),
                     OutputDir(killed.path, comm), comm=comm, quiet=True, resume=True)

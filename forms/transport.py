@@ -35,9 +35,10 @@ Crank–Nicolson run therefore sees that change too (measured orders 1.48, 1.18 
 temporal-order tests isolate the time schemes with SUPG off). ``supg="full"`` uses
 each species' own a (robust when segregation dominates, but sum_i c_i = 1 then drifts by O(h^2));
 ``supg="bulk"`` uses the species-independent a = u - u_m and the same tau for all species, so the
-stabilisation terms sum to tau R(sum c) (a . grad v) and sum c = 1 is kept exactly. The optional
-discontinuity-capturing term adds an isotropic artificial diffusivity
-nu_dc = c_dc * h * |R(c_lag)| / (|grad c_lag| + eps) computed from the lagged iterate.
+stabilisation terms sum to tau R(sum c) (a . grad v) and sum c = 1 is kept exactly. (A lagged
+residual-based discontinuity-capturing diffusivity was tried and removed: it slowed the Picard
+iteration 2-7x and did not reduce the overshoot of a sharp segregation front; sharp fronts are
+handled by the mesh-Peclet guard of the scenes, ``supg="full"`` and the bounds check instead.)
 
 Every species shares one compiled form: the species-dependent quantities (w_p, previous states,
 inflow and Dirichlet data, source) are :class:`dolfinx.fem.Function` objects whose values are
@@ -48,7 +49,7 @@ from __future__ import annotations
 
 import dolfinx_solver  # noqa: F401  (must precede dolfinx)
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import ufl
 from dolfinx import fem
@@ -90,7 +91,6 @@ class TransportTerms:
         outflow: facet-tag ids where the advective flux (u.n) c leaves.
         inflow: facet-tag ids where the advective flux (u.n) c_in enters.
         supg: ``"full"``, ``"bulk"`` or ``"off"`` (see the module docstring).
-        dc_coefficient: > 0 adds the lagged discontinuity-capturing diffusion with this c_dc.
     """
 
     velocity: ufl.core.expr.Expr
@@ -105,13 +105,10 @@ class TransportTerms:
     outflow: tuple[int, ...] = ()
     inflow: tuple[int, ...] = ()
     supg: str = "full"
-    dc_coefficient: float = 0.0
 
     def __post_init__(self) -> None:
         require_choice("numerics.supg", self.supg, SUPG_MODES)
         require_choice("numerics.diffusion", self.diffusion, DIFFUSION_MODELS)
-        if not self.dc_coefficient >= 0.0:
-            raise FemsegError("numerics.dc_coefficient", f"got {self.dc_coefficient!r}", "[0, inf)")
 
 
 @dataclass(slots=True, kw_only=True)
@@ -125,7 +122,6 @@ class SpeciesData:
         c_older: concentration two levels back (BDF2 only).
         c_in: inflow concentration on the ``inflow`` facets.
         source: volumetric source f (manufactured solutions), or None.
-        c_lag: lagged iterate for the discontinuity-capturing term, or None.
     """
 
     seg: fem.Function
@@ -134,8 +130,6 @@ class SpeciesData:
     c_older: fem.Function | None = None
     c_in: fem.Function | fem.Constant | None = None
     source: fem.Function | ufl.core.expr.Expr | None = None
-    c_lag: fem.Function | None = None
-    extra: dict = field(default_factory=dict)
 
 
 def diffusion_tensor(terms: TransportTerms) -> ufl.core.expr.Expr:
@@ -182,8 +176,6 @@ def galerkin_operator(c, v, terms: TransportTerms, data: SpeciesData, wp, *, sou
             G += un * data.c_in * v * ds(tag)
     if source and data.source is not None:
         G += -data.source * v * dx
-    if terms.dc_coefficient > 0.0 and data.c_lag is not None:
-        G += _dc_viscosity(terms, data, wp) * ufl.inner(ufl.grad(c), ufl.grad(v)) * dx
     return G
 
 
@@ -206,15 +198,6 @@ def supg_tau(a, terms: TransportTerms, h, *, mass=None, dt=None):
         m = 1.0 if mass is None else mass
         inv2 += (2.0 * m / dt) ** 2
     return 1.0 / ufl.sqrt(inv2 + 1e-300)
-
-
-def _dc_viscosity(terms: TransportTerms, data: SpeciesData, wp):
-    """Lagged residual-based discontinuity-capturing diffusivity c_dc h |R| / (|grad c| + eps)."""
-    mesh = data.c_lag.function_space.mesh
-    h = ufl.CellDiameter(mesh)
-    r = strong_residual(data.c_lag, terms, data, wp)
-    grad_norm = ufl.sqrt(ufl.dot(ufl.grad(data.c_lag), ufl.grad(data.c_lag)) + 1e-12)
-    return terms.dc_coefficient * h * abs(r) / grad_norm
 
 
 def species_step_form(

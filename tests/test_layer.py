@@ -49,6 +49,22 @@ def test_march_and_2d_agree_and_converge_together():
     assert diffs[0] / diffs[1] > 3.0
 
 
+def test_march_and_2d_agree_to_1e3_at_100x200():
+    """Matched resolution (nz = 100, nx = 200 = 1/dx): max |c_march - c_2d| <= 1e-3 for x~ >= 0.1.
+
+    Closer to the inlet both paths resolve the singular no-slip inlet corner (u~ = 0 at z~ = 0,
+    where the weak 2-D inflow imposes no value) differently: the difference there is 0.24 at
+    x~ = 0, 1.1e-2 at x~ = 0.02 and 2.3e-3 at x~ = 0.05, and it shrinks with h (see
+    benchmarks/results/chute.md).
+    """
+    nz, nx = 100, 200
+    m = march_layer(BAGNOLD, segregation=KAPPA, peclet=PE, inlet=mixed(3), n_cells=nz,
+                    dx=1.0 / nx, scheme="cn")
+    s = solve_layer_2d(BAGNOLD, segregation=KAPPA, peclet=PE, inlet=mixed(3), nx=nx, nz=nz,
+                       guess=m)
+    assert np.abs(m.c - s.c)[m.x >= 0.1 - 1e-12].max() <= 1e-3
+
+
 def test_euler_marching_is_first_order_in_dx():
     """Backward Euler in x: halving dx halves the change against a CN reference."""
     ref = march_layer(BAGNOLD, segregation=KAPPA, peclet=PE, inlet=mixed(3), n_cells=40,

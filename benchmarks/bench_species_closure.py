@@ -65,7 +65,8 @@ def main():
     sizes = [2.0, 3.2, 5.0]
     z_ref, c_ref, _, _ = run(sizes, 1600)
     print("## Closure: all n species vs n - 1 (fig. 2.4 chute, x~ = 0.7, dx = 0.005)\n")
-    print("| cells | closure | max err small | max err medium | max err large | sum-c drift | time (s) |")
+    print("| cells | closure | max err small | max err medium | max err large | sum-c drift "
+          "| time (s) |")
     print("|---|---|---|---|---|---|---|")
     for n_cells in (50, 100, 200):
         for closure in ("all", "eliminate"):

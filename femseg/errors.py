@@ -38,7 +38,9 @@ def require_finite(field: str, value: Any) -> float:
     try:
         x = float(value)
     except (TypeError, ValueError):
-        raise FemsegError(field, f"expected a number, got {value!r}", "a finite real number") from None
+        raise FemsegError(
+            field, f"expected a number, got {value!r}", "a finite real number"
+        ) from None
     if not math.isfinite(x):
         raise FemsegError(field, f"got {value!r}", "a finite real number")
     return x
@@ -66,7 +68,9 @@ def require_range(
     x = require_finite(field, value)
     left = "(" if lo_open or lo is None else "["
     right = ")" if hi_open or hi is None else "]"
-    interval = f"{left}{'-inf' if lo is None else _fmt(lo)}, {'inf' if hi is None else _fmt(hi)}{right}"
+    low = "-inf" if lo is None else _fmt(lo)
+    high = "inf" if hi is None else _fmt(hi)
+    interval = f"{left}{low}, {high}{right}"
     if units:
         interval += f" {units}"
     if lo is not None and (x < lo or (lo_open and x == lo)):

@@ -32,9 +32,10 @@ def march(
 
     ``system.C_old`` must hold the inlet profiles at ``stations[0]``. Before each step,
     ``set_station(x_new, x_old)`` updates the mass weights / velocities for the step and
-    ``system.dt`` is set to x_new - x_old. After each accepted step ``on_station(k, x_k, system)`` is
-    called (k = 1, 2, ...), so a scene can record profiles and fluxes as it goes. The first Picard
-    iterate of each step extrapolates the two previous stations linearly.
+    ``system.dt`` is set to x_new - x_old. After each accepted step
+    ``on_station(k, x_k, system)`` is called (k = 1, 2, ...), so a scene can record profiles and
+    fluxes as it goes. The first Picard iterate of each step extrapolates the two previous
+    stations linearly.
 
     Returns:
         The total number of Picard iterations.

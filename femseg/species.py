@@ -94,7 +94,9 @@ class SpeciesSystem:
         self.closure = require_choice("numerics.closure", closure, ("all", "eliminate"))
         require_choice("numerics.scheme", scheme, SCHEMES)
         if scheme != "steady" and dt is None:
-            raise FemsegError("numerics.dt", f"scheme {scheme!r} needs a time step", "a Constant > 0")
+            raise FemsegError(
+                "numerics.dt", f"scheme {scheme!r} needs a time step", "a Constant > 0"
+            )
         S = np.asarray(segregation, dtype=float)
         if S.ndim != 2 or S.shape[0] != S.shape[1]:
             raise FemsegError("segregation", f"expected a square matrix, got shape {S.shape}")
@@ -161,7 +163,7 @@ class SpeciesSystem:
         return self._solvers[scheme]
 
     def segregation_sum(self, C: np.ndarray) -> np.ndarray:
-        """s_i = sum_j S_ij c_j at every dof (w_p,i = gamma_dot s_i, eq. 2.5/3.6); shape (ndofs, n)."""
+        """s_i = sum_j S_ij c_j at every dof (w_p,i = gamma_dot s_i, eq. 2.5/3.6), (ndofs, n)."""
         return C @ self.S.T
 
     def _load_species(self, i: int, W: np.ndarray, W_old: np.ndarray | None) -> None:
@@ -315,5 +317,5 @@ class SpeciesIntegrals:
         return np.array([self._assemble(self._mass, C[:, i]) for i in range(C.shape[1])])
 
     def flux(self, name: str, C: np.ndarray) -> np.ndarray:
-        """Outward advective flux int (u.n) c_i ds through facet group ``name`` for every species."""
+        """Outward advective flux int (u.n) c_i ds through facet group ``name``, per species."""
         return np.array([self._assemble(self._flux[name], C[:, i]) for i in range(C.shape[1])])

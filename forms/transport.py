@@ -13,9 +13,9 @@ with
            w_p,i = gamma_dot * s_i with s_i = sum_j S_ij c_j, the *segregation sum* (a P1 Function
            lagged in a Picard iteration, so each solve is linear). Keeping gamma_dot as a separate
            factor makes sum_i w_p,i c_i = gamma_dot sum_ij S_ij c_i c_j = 0 hold pointwise,
-    chi    indicator of the flowing layer (1 in the layer, 0 in the bed): segregation acts only there,
+    chi    indicator of the flowing layer (1 in the layer, 0 in the bed): segregation acts there,
     K      D I (isotropic) or D n_hat n_hat^T (normal-only diffusion, eq. 2.13 -> 2.14),
-    m      a mass weight: 1 for time stepping; u~(z) when marching in x~ (x~ is time-like, eq. 2.14).
+    m      a mass weight: 1 for time stepping; u~(z) when marching in x~ (time-like, eq. 2.14).
 
 The weak form is conservative: the flux b c - K grad c is integrated by parts, so the natural
 boundary condition is zero total (segregation + diffusion) flux at free surfaces, walls and the
@@ -151,7 +151,7 @@ def _advective_velocity(terms: TransportTerms, wp: ufl.core.expr.Expr) -> ufl.co
 
 
 def galerkin_operator(c, v, terms: TransportTerms, data: SpeciesData, wp, *, source=True):
-    """Spatial Galerkin part G(c, v): conservative advection + segregation, ALE, diffusion, boundaries.
+    """Spatial Galerkin part G(c, v): advection + segregation, ALE, diffusion, boundaries.
 
     Integration by parts of div(b c - K grad c) leaves boundary terms only where the total flux is
     not zero: advective outflow (u.n) c v and prescribed inflow (u.n) c_in v (eq. 2.15 elsewhere).
@@ -216,7 +216,7 @@ def species_step_form(
         V: scalar concentration space.
         terms: species-independent operator ingredients.
         data: species data Functions (overwritten per species before assembly).
-        scheme: ``"steady"``, ``"euler"`` (backward Euler), ``"cn"`` (Crank–Nicolson) or ``"bdf2"``.
+        scheme: ``"steady"``, ``"euler"`` (backward Euler), ``"cn"`` (Crank–Nicolson), ``"bdf2"``.
         dt: time step (or x~ step when marching) as a Constant; required unless steady.
         mass: mass weight m at the new level (default 1); ``u~`` when marching in x~.
         mass_old: mass weight at the old level (default: ``mass``).

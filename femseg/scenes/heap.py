@@ -79,10 +79,11 @@ from femseg.config import (
 from femseg.errors import FemsegError
 from femseg.forms.transport import TransportTerms
 from femseg.kinematics.heap import HEAP_K_DEFAULT, BoundedHeapKinematics
-from femseg.mixture import Distribution, Mixture, discretise, make_distribution
+from femseg.mixture import Distribution, Mixture
 from femseg.output import FieldWriter, OutputDir, Summary, new_figure, plot_field
 from femseg.progress import Progress
 from femseg.scenes.layer import CN_STARTUP_STEPS, cell_peclet, required_cells
+from femseg.scenes.mixture_input import discretise_feed, feed_distribution, mixture_section
 from femseg.segregation import DensitySegregation, SizeSegregation
 from femseg.species import PicardOptions, SpeciesIntegrals, SpeciesSystem
 
@@ -106,29 +107,8 @@ _BOTTOM, _TOP, _INLET, _END = 1, 2, 3, 4
 
 SCHEMA = Section(
     "heap",
-    Section(
-        "mixture",
-        Field("property", str, default="size", choices=("size", "density"),
-              doc="size (eq. 3.3) or density (eq. 3.12) polydispersity"),
-        Field("distribution", str, default="lognormal",
-              choices=("uniform", "lognormal", "triangular"), doc="feed pdf c(a~), table 3.1"),
-        Field("a_min", float, default=0.5, lo=0.0, lo_open=True, doc="smallest a~ = a/ref"),
-        Field("a_max", float, default=2.0, lo=0.0, lo_open=True, doc="largest a~ = a/ref"),
-        Field("d0", float, default=2.0, units="mm", lo=0.0, lo_open=True,
-              doc="size reference: a~ = diameter/d0"),
-        Field("rho0", float, default=1000.0, units="kg/m^3", lo=0.0, lo_open=True,
-              doc="density reference: a~ = rho/rho0"),
-        Field("d", float, default=3.0, units="mm", lo=0.0, lo_open=True,
-              doc="common particle diameter of a density mixture (eq. 3.12)"),
-        Field("mu", float, default=0.0, doc="log-normal mean of ln a~"),
-        Field("sigma", float, default=0.3, lo=0.0, lo_open=True, doc="log-normal width"),
-        Field("mode", float, required=False, doc="triangular peak (default: mid-range)"),
-        Field("rule", str, default="midpoint", choices=("midpoint", "gauss", "composite_gauss"),
-              doc="species quadrature of the integral in eq. 3.4"),
-        Field("d_alpha", float, default=0.03, lo=0.0, lo_open=True, doc="midpoint class width"),
-        Field("n_nodes", int, default=8, lo=2, hi=200, doc="Gauss nodes (per piece)"),
-        doc="feed mixture",
-    ),
+    mixture_section(distribution="lognormal", a_max=2.0, d_alpha=0.03, d=3.0, discrete=False,
+                    doc="feed mixture"),
     Section(
         "heap",
         Field("W", float, default=0.69, units="m", lo=0.0, lo_open=True, doc="heap width"),
@@ -178,12 +158,6 @@ SCHEMA = Section(
 register_schema("heap", SCHEMA)
 
 
-def _scoped(prefix: str, error: FemsegError) -> FemsegError:
-    """Re-raise a library error with its field under the scene-file section ``prefix``."""
-    return FemsegError(f"{prefix}.{error.field}", str(error).split(": ", 1)[-1].split(
-        " (allowed:")[0], error.allowed)
-
-
 @dataclass(frozen=True, slots=True, kw_only=True)
 class HeapModel:
     """Everything a heap solve needs, in the dimensionless variables of eq. (3.9).
@@ -223,34 +197,14 @@ class HeapModel:
         return self.mixture.values
 
 
-def _distribution(p: Params) -> Distribution:
-    ref = p.d0 if p.property == "size" else p.rho0
-    params: dict[str, Any] = {"a_min": p.a_min, "a_max": p.a_max, "d0": ref,
-                              "property": p.property}
-    if p.distribution == "lognormal":
-        params.update(mu=p.mu, sigma=p.sigma)
-    elif p.distribution == "triangular" and p.mode is not None:
-        params["mode"] = p.mode
-    try:
-        return make_distribution(p.distribution, **params)
-    except FemsegError as err:
-        raise _scoped("mixture", err) from None
-
-
 def _discretise(dist: Distribution, p: Params) -> tuple[Mixture, np.ndarray]:
-    width = dist.a_max - dist.a_min
+    """Species of the feed and their quadrature weights in a~ (fraction / weight ~ pdf)."""
+    mix = discretise_feed(dist, p)
     if p.rule == "midpoint":
-        if p.d_alpha > 0.5 * width:
-            raise FemsegError("mixture.d_alpha", f"got {p.d_alpha:g}: fewer than 2 species",
-                              f"(0, {0.5 * width:g}] (at least two classes on [a_min, a_max])")
-        mix = discretise(dist, rule="midpoint", d_alpha=p.d_alpha)
-        weights = np.diff(mix.bounds) / dist.d0
-    else:
-        mix = discretise(dist, rule=p.rule, n=p.n_nodes)
-        pieces = np.array([dist.a_min, dist.a_max]) if p.rule == "gauss" else dist.pieces()
-        _, w = np.polynomial.legendre.leggauss(p.n_nodes)
-        weights = np.concatenate([0.5 * (hi - lo) * w for lo, hi in itertools.pairwise(pieces)])
-    return mix, weights
+        return mix, np.diff(mix.bounds) / dist.d0
+    pieces = np.array([dist.a_min, dist.a_max]) if p.rule == "gauss" else dist.pieces()
+    _, w = np.polynomial.legendre.leggauss(p.n_nodes)
+    return mix, np.concatenate([0.5 * (hi - lo) * w for lo, hi in itertools.pairwise(pieces)])
 
 
 def build_model(config: Mapping[str, Any]) -> HeapModel:
@@ -261,7 +215,7 @@ def build_model(config: Mapping[str, Any]) -> HeapModel:
     """
     p = config if isinstance(config, Params) else validate(config, SCHEMA)
     m, h, s = p.mixture, p.heap, p.segregation
-    dist = _distribution(m)
+    dist = feed_distribution(m)
     mix, weights = _discretise(dist, m)
     if m.property == "size":
         d_bar = mix.mean()  # mm, volume-weighted mean diameter

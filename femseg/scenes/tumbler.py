@@ -75,9 +75,9 @@ from femseg.errors import FemsegError, require_range
 from femseg.forms.transport import TransportTerms
 from femseg.kinematics.tumbler import TUMBLER_EPS_DEFAULT, TumblerKinematics
 from femseg.meshes.tumbler import TumblerMesh, build_tumbler_mesh
-from femseg.mixture import Mixture, discretise, make_distribution
 from femseg.output import FieldWriter, OutputDir, Summary, new_figure
 from femseg.progress import Progress
+from femseg.scenes.mixture_input import build_mixture, mixture_section
 from femseg.segregation import DensitySegregation, SizeSegregation
 from femseg.species import PicardOptions, SpeciesIntegrals, SpeciesSystem
 from femseg.timestepping import CheckpointPolicy, StepControl, TimeStepper
@@ -111,33 +111,8 @@ SCHEMA = Section(
               doc="maximum layer thickness"),
         doc="geometry and kinematics (App. F)",
     ),
-    Section(
-        "mixture",
-        Field("property", str, default="size", choices=("size", "density")),
-        Field("distribution", str, default="uniform",
-              choices=("uniform", "triangular", "lognormal", "discrete"),
-              doc="pdf c(a~) (table 3.1) or discrete species"),
-        Field("a_min", float, default=0.5, lo=0.0, lo_open=True, doc="smallest a~"),
-        Field("a_max", float, default=1.5, lo=0.0, lo_open=True, doc="largest a~"),
-        Field("d0", float, default=2.0, units="mm", lo=0.0, lo_open=True,
-              doc="size reference: a~ = diameter/d0"),
-        Field("rho0", float, default=1000.0, units="kg/m^3", lo=0.0, lo_open=True,
-              doc="density reference: a~ = rho/rho0"),
-        Field("d", float, default=2.0, units="mm", lo=0.0, lo_open=True,
-              doc="common diameter of a density mixture (eq. 3.12)"),
-        Field("mu", float, default=0.0, doc="log-normal mean of ln a~"),
-        Field("sigma", float, default=0.3, lo=0.0, lo_open=True, doc="log-normal width"),
-        Field("mode", float, required=False, doc="triangular peak (default: mid-range)"),
-        Field("rule", str, default="midpoint", choices=("midpoint", "gauss", "composite_gauss")),
-        Field("d_alpha", float, default=0.05, lo=0.0, lo_open=True,
-              doc="midpoint class width in a~ (seed: 0.05)"),
-        Field("n_nodes", int, default=8, lo=2, hi=200, doc="Gauss nodes (per piece)"),
-        Field("values", list[float], required=False, lo=0.0, lo_open=True,
-              doc="discrete species a~ (distribution = discrete)"),
-        Field("fractions", list[float], required=False, lo=0.0, hi=1.0,
-              doc="discrete volume fractions (default equal)"),
-        doc="initially well-mixed mixture",
-    ),
+    mixture_section(distribution="uniform", a_max=1.5, d_alpha=0.05, d=2.0, discrete=True,
+                    doc="initially well-mixed mixture"),
     Section(
         "segregation",
         Field("B", float, default=0.26, lo=0.0, lo_open=True, doc="eq. 3.3"),
@@ -314,34 +289,6 @@ class TumblerModel:
         return int(self.a.size)
 
 
-def _scoped(prefix: str, error: FemsegError) -> FemsegError:
-    message = str(error).split(": ", 1)[-1].split(" (allowed:")[0]
-    return FemsegError(f"{prefix}.{error.field}", message, error.allowed)
-
-
-def _mixture(m: Params) -> Mixture:
-    ref = m.d0 if m.property == "size" else m.rho0
-    try:
-        if m.distribution == "discrete":
-            if m["values"] is None:
-                raise FemsegError("values", "required for distribution = discrete",
-                                  "a list of a~ values")
-            return Mixture.discrete(np.asarray(m["values"]) * ref, m.fractions, property=m.property,
-                                    d0=ref)
-        params: dict[str, Any] = {"a_min": m.a_min, "a_max": m.a_max, "d0": ref,
-                                  "property": m.property}
-        if m.distribution == "lognormal":
-            params.update(mu=m.mu, sigma=m.sigma)
-        elif m.distribution == "triangular" and m.mode is not None:
-            params["mode"] = m.mode
-        dist = make_distribution(m.distribution, **params)
-        if m.rule == "midpoint":
-            return discretise(dist, rule="midpoint", d_alpha=m.d_alpha)
-        return discretise(dist, rule=m.rule, n=m.n_nodes)
-    except FemsegError as err:
-        raise _scoped("mixture", err) from None
-
-
 def build_model(config: Mapping[str, Any]) -> TumblerModel:
     """Mixture, segregation matrix and tumbler groups from validated scene parameters.
 
@@ -358,7 +305,7 @@ def build_model(config: Mapping[str, Any]) -> TumblerModel:
     else:
         eps = tb.eps
     kin = TumblerKinematics(eps=eps)
-    mix = _mixture(m)
+    mix = build_mixture(m)
     if mix.n < 2:
         raise FemsegError("mixture", "a single species does not segregate", "two or more species")
     if m.property == "size":

@@ -21,9 +21,8 @@ from __future__ import annotations
 
 import dolfinx_solver  # noqa: F401  (must precede dolfinx)
 
+import io
 import json
-import os
-import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -32,6 +31,7 @@ from dolfinx import fem
 from mpi4py import MPI
 
 from femseg.errors import FemsegError
+from femseg.output import atomic_write_bytes
 
 __all__ = ["DofKeys", "latest_checkpoint", "load_checkpoint", "save_checkpoint"]
 
@@ -72,17 +72,9 @@ class DofKeys:
 
 
 def _atomic_save(path: Path, arrays: dict[str, np.ndarray]) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as handle:
-            np.savez(handle, **arrays)
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    buffer = io.BytesIO()
+    np.savez(buffer, **arrays)
+    atomic_write_bytes(path, buffer.getvalue())
 
 
 def save_checkpoint(

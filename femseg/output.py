@@ -36,6 +36,7 @@ from femseg.errors import FemsegError
 
 __all__ = [
     "FieldWriter",
+    "atomic_write_bytes",
     "OutputDir",
     "Summary",
     "jsonable",
@@ -55,6 +56,24 @@ def _bcast_error(comm: MPI.Comm, message: str | None) -> None:
     message = comm.bcast(message, root=0)
     if message is not None:
         raise FemsegError("out", message, "an empty or new directory, or pass --overwrite")
+
+
+def atomic_write_bytes(target: Path, data: bytes) -> None:
+    """Write ``data`` to ``target`` atomically: a temporary file in the same folder, fsync, rename.
+
+    A reader (or a run killed mid-write) sees either the old file or the new one, never a part.
+    """
+    target.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=target.parent, prefix=f".{target.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as handle:
+            handle.write(data)
+            handle.flush()
+            os.fsync(handle.fileno())
+        os.replace(tmp, target)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
 
 
 class OutputDir:
@@ -110,19 +129,8 @@ class OutputDir:
 
     def _atomic_write(self, name: str, data: bytes) -> Path:
         target = self.file(name)
-        if self.comm.rank != 0:
-            return target
-        target.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=target.parent, prefix=f".{target.name}.", suffix=".tmp")
-        try:
-            with os.fdopen(fd, "wb") as handle:
-                handle.write(data)
-                handle.flush()
-                os.fsync(handle.fileno())
-            os.replace(tmp, target)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
+        if self.comm.rank == 0:
+            atomic_write_bytes(target, data)
         return target
 
     def write_text(self, name: str, text: str) -> Path:

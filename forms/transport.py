@@ -31,8 +31,8 @@ residual R and
 
 (Shakib–Hughes–Johan form; the time term is dropped for steady problems). Because tau depends on
 dt, refining dt also changes the stabilisation: a self-convergence study in dt of an SUPG-stabilised
-Crank–Nicolson run therefore sees that change too (measured orders 1.48, 1.18 with ``"full"``; the
-temporal-order tests isolate the time schemes with SUPG off). ``supg="full"`` uses
+Crank–Nicolson run therefore sees that change too (measured orders 1.48, 1.18 with ``"full"``);
+``supg_time_term=False`` uses the steady tau for every scheme and restores the schemes' orders. ``supg="full"`` uses
 each species' own a (robust when segregation dominates, but sum_i c_i = 1 then drifts by O(h^2));
 ``supg="bulk"`` uses the species-independent a = u - u_m and the same tau for all species, so the
 stabilisation terms sum to tau R(sum c) (a . grad v) and sum c = 1 is kept exactly. (A lagged
@@ -91,6 +91,9 @@ class TransportTerms:
         outflow: facet-tag ids where the advective flux (u.n) c leaves.
         inflow: facet-tag ids where the advective flux (u.n) c_in enters.
         supg: ``"full"``, ``"bulk"`` or ``"off"`` (see the module docstring).
+        supg_time_term: include (2m/dt)^2 in tau (the transient form); ``False`` uses the steady
+            tau, so the stabilisation — and the spatial scheme — does not change with dt (what a
+            step-size controller or a dt self-convergence study needs).
     """
 
     velocity: ufl.core.expr.Expr
@@ -105,6 +108,7 @@ class TransportTerms:
     outflow: tuple[int, ...] = ()
     inflow: tuple[int, ...] = ()
     supg: str = "full"
+    supg_time_term: bool = True
 
     def __post_init__(self) -> None:
         require_choice("numerics.supg", self.supg, SUPG_MODES)
@@ -258,6 +262,8 @@ def species_step_form(
         R = dmc + strong_residual(c, terms, data, wp)
         tau_args = {"mass": 1.5 * m, "dt": dt}
 
+    if not terms.supg_time_term:
+        tau_args = {}
     if terms.supg == "bulk":
         a_vel = _advective_velocity(terms, 0.0)
     if terms.supg in ("full", "bulk"):

@@ -45,7 +45,7 @@ def exact(X, t):
 class Transient:
     """The manufactured transient on one mesh, stepped with one scheme."""
 
-    def __init__(self, scheme: str) -> None:
+    def __init__(self, scheme: str, *, supg: str = "off", supg_time_term: bool = True) -> None:
         msh = dmesh.create_unit_square(MPI.COMM_WORLD, 6, 6)
         msh.topology.create_connectivity(1, 2)
         self.msh = msh
@@ -58,7 +58,8 @@ class Transient:
         u_h = fem.Function(fem.functionspace(msh, ("Lagrange", 2, (2,))))
         u_h.interpolate(fem.Expression(u, u_h.function_space.element.interpolation_points))
         terms = TransportTerms(velocity=u_h, shear_rate=1.0, normal=n_hat, diffusivity=D,
-                               dx=ufl.dx(domain=msh), ds=ufl.ds(domain=msh), supg="off")
+                               dx=ufl.dx(domain=msh), ds=ufl.ds(domain=msh), supg=supg,
+                               supg_time_term=supg_time_term)
         self.V = fem.functionspace(msh, ("Lagrange", 2))
         Q = fem.functionspace(msh, ("Lagrange", 4))
         self.dt = fem.Constant(msh, 0.1)
@@ -130,3 +131,16 @@ def test_temporal_order(scheme):
     errors = np.array([problem.l2_difference(a, b) for a, b in zip(states, states[1:])])
     rates = np.log2(errors[:-1] / errors[1:])
     assert np.all(np.abs(rates - EXPECTED_ORDER[scheme]) <= 0.15), (errors, rates)
+
+
+@pytest.mark.parametrize("scheme", ["cn", "bdf2"])
+def test_step_independent_tau_keeps_second_order_with_supg(scheme):
+    """With SUPG on and the steady tau (``supg_time_term=False``) CN and BDF2 stay second order.
+
+    With the transient tau the same study gives CN 1.48, 1.18 (see the module docstring).
+    """
+    problem = Transient(scheme, supg="full", supg_time_term=False)
+    states = [problem.run(n) for n in STEPS[scheme]]
+    errors = np.array([problem.l2_difference(a, b) for a, b in zip(states, states[1:])])
+    rates = np.log2(errors[:-1] / errors[1:])
+    assert np.all(np.abs(rates - 2.0) <= 0.15), (errors, rates)

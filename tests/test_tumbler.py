@@ -227,3 +227,23 @@ def test_steady_state_is_detected(mpi_tmp_path):
         on_disk = json.loads((out.path / "summary.json").read_text())
         assert on_disk["status"] == "complete"
 
+
+
+def test_adaptive_step_grows_with_step_independent_tau(mpi_tmp_path):
+    """With ``supg_tau = "steady"`` the step-doubling controller can grow dt on the tumbler.
+
+    Measured: 17 steps, dt 0.01 -> 0.23, 0.5 s. With the transient tau (2/dt in tau) the spatial
+    scheme changes with dt and the step-doubling estimate sees that change: at tol = 1e-3 the same
+    quarter rotation did not finish in 500 s.
+    """
+    cfg = {"mixture": BIDISPERSE,
+           "numerics": {**COARSE, "dt": 0.01, "adaptive": True, "tol": 1e-2, "supg_tau": "steady"},
+           "run": {"rotations": [0.0, 0.25], "until_steady": False, "line_points": 21},
+           "outputs": {"fields": False, "figures": False}}
+    out = OutputDir.create(mpi_tmp_path / "adaptive", comm=MPI.COMM_WORLD)
+    summary = tumbler.run(cfg, out, comm=MPI.COMM_WORLD, quiet=True)
+    solver = summary["solver"]
+    assert solver["dt_used_max"] > 10 * cfg["numerics"]["dt"]
+    assert solver["steps"] < 60
+    assert solver["error_max"] <= cfg["numerics"]["tol"]
+    assert np.isclose(solver["t"], 0.5 * math.pi)

@@ -139,6 +139,9 @@ SCHEMA = Section(
         Field("error_norm", str, default="rms", choices=("rms", "max"),
               doc="norm of the adaptive error estimate over dofs and species"),
         Field("supg", str, default="bulk", choices=("bulk", "full", "off")),
+        Field("supg_tau", str, default="transient", choices=("transient", "steady"),
+              doc="steady: tau without its 2/dt term, so the spatial scheme does not change "
+                  "with dt (lets the adaptive step grow)"),
         Field("picard_tol", float, default=1e-8, lo=0.0, lo_open=True),
         Field("picard_max", int, default=50, lo=1),
         Field("quadrature_degree", int, default=2, lo=1, hi=8),
@@ -363,14 +366,16 @@ class TumblerProblem:
         scheme: ``"cn"``, ``"euler"`` or ``"bdf2"``.
         dt: initial or fixed step in t~.
         supg: SUPG mode of the core form (``"bulk"`` keeps sum c = 1).
+        supg_tau: ``"transient"`` (tau with its 2/dt term) or ``"steady"`` (step-independent).
         picard: Picard options.
         quadrature_degree: explicit quadrature degree.
         comm: communicator.
     """
 
     def __init__(self, model: TumblerModel, *, h_layer: float, h_bed: float, scheme: str = "cn",
-                 dt: float = 1e-3, supg: str = "bulk", picard: PicardOptions = PicardOptions(),
-                 quadrature_degree: int = 2, comm: MPI.Comm = MPI.COMM_WORLD) -> None:
+                 dt: float = 1e-3, supg: str = "bulk", supg_tau: str = "transient",
+                 picard: PicardOptions = PicardOptions(), quadrature_degree: int = 2,
+                 comm: MPI.Comm = MPI.COMM_WORLD) -> None:
         kin = model.kinematics
         if h_layer > kin.eps:
             raise FemsegError("numerics.h_layer", f"got {h_layer:g}, thicker than the layer",
@@ -394,7 +399,7 @@ class TumblerProblem:
             velocity=self.velocity, shear_rate=fem.Constant(msh, kin.layer_shear),
             normal=ufl.as_vector((0.0, 1.0)), diffusivity=diffusivity,
             diffusion=model.direction, layer_indicator=self.chi, dx=ufl.dx(domain=msh),
-            ds=ufl.ds(domain=msh), supg=supg,
+            ds=ufl.ds(domain=msh), supg=supg, supg_time_term=supg_tau == "transient",
         )
         self.system = SpeciesSystem(
             self.V, terms, segregation=model.segregation, scheme=scheme,
@@ -506,7 +511,7 @@ def run(config: Mapping[str, Any], out: OutputDir, *, comm: MPI.Comm, quiet: boo
     nm, rn = p.numerics, p.run
     problem = TumblerProblem(
         model, h_layer=nm.h_layer, h_bed=nm.h_bed, scheme=nm.scheme, dt=nm.dt, supg=nm.supg,
-        picard=PicardOptions(tol=nm.picard_tol, max_iterations=nm.picard_max),
+        supg_tau=nm.supg_tau, picard=PicardOptions(tol=nm.picard_tol, max_iterations=nm.picard_max),
         quadrature_degree=nm.quadrature_degree, comm=comm,
     )
     system = problem.system

@@ -22,6 +22,7 @@ The results are printed as Markdown tables on rank 0.
 from __future__ import annotations
 
 import dolfinx_solver  # noqa: F401  (must precede dolfinx)
+import femseg  # noqa: F401  (one BLAS thread per MPI rank; before NumPy)
 
 import argparse
 import time

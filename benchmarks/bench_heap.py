@@ -18,6 +18,7 @@ a fixed spatial resolution (only the species error is measured).
 """
 
 import dolfinx_solver  # noqa: F401  (must precede dolfinx)
+import femseg  # noqa: F401  (one BLAS thread per MPI rank; before NumPy)
 
 import argparse
 import json

@@ -14,6 +14,7 @@ Run: ``python benchmarks/bench_hopper.py`` and ``mpirun -n 2 python benchmarks/b
 """
 
 import dolfinx_solver  # noqa: F401  (must precede dolfinx / petsc4py)
+import femseg  # noqa: F401  (one BLAS thread per MPI rank; before NumPy)
 
 import math
 import time

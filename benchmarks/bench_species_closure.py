@@ -15,6 +15,7 @@ Run:  .venv/bin/python benchmarks/bench_species_closure.py
 """
 
 import dolfinx_solver  # noqa: F401
+import femseg  # noqa: F401  (one BLAS thread per MPI rank; before NumPy)
 
 import time
 

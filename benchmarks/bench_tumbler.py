@@ -16,6 +16,7 @@ is not rerun (so the reference is computed once). Results: benchmarks/results/tu
 """
 
 import dolfinx_solver  # noqa: F401  (must precede dolfinx)
+import femseg  # noqa: F401  (one BLAS thread per MPI rank; before NumPy)
 
 import argparse
 import json
@@ -44,14 +45,15 @@ def cloud() -> np.ndarray:
     return np.column_stack([x[keep], z[keep], np.zeros(keep.sum())])
 
 
-def run_setting(case: str, setting: str, *, rotations: float, scheme: str, picard_tol: float):
+def run_setting(case: str, setting: str, *, rotations: float, scheme: str, picard_tol: float,
+                supg_tau: str):
     h_layer, h_bed, dt = (float(v) for v in setting.split(":"))
     model = tumbler.build_model(validate({"mixture": CASES[case]}, tumbler.SCHEMA))
     comm = MPI.COMM_WORLD
     comm.barrier()
     start = time.perf_counter()
     problem = tumbler.TumblerProblem(model, h_layer=h_layer, h_bed=h_bed, scheme=scheme, dt=dt,
-                                     picard=PicardOptions(tol=picard_tol))
+                                     supg_tau=supg_tau, picard=PicardOptions(tol=picard_tol))
     system = problem.system
     system.set_state(problem.well_mixed())
     mass0 = problem.integrals.mass(system.C)
@@ -82,20 +84,26 @@ def main() -> None:
     parser.add_argument("--rotations", type=float, default=1.0)
     parser.add_argument("--scheme", default="cn")
     parser.add_argument("--picard-tol", type=float, default=1e-8)
+    parser.add_argument("--supg-tau", choices=("steady", "transient"), default="steady")
     parser.add_argument("--save", default="/tmp/tumbler_bench")
     args = parser.parse_args()
     comm = MPI.COMM_WORLD
     save = Path(args.save)
     rows = []
     for setting in [args.reference, *args.settings]:
-        path = save / f"{args.case}_{args.scheme}_{setting.replace(':', '_')}_np{comm.size}.npz"
+        key = f"{args.case}_{args.scheme}_{args.supg_tau}_tol{args.picard_tol:g}"
+        path = save / f"{key}_{setting.replace(':', '_')}_np{comm.size}.npz"
+        if setting == args.reference and not path.is_file():  # a reference from any rank count
+            path = next(iter(sorted(save.glob(f"{key}_{setting.replace(':', '_')}_np*.npz"))),
+                        path)
         if path.is_file():
             with np.load(path) as data:
                 result = {k: data[k] for k in data.files}
             result = {k: (v.item() if v.ndim == 0 else v) for k, v in result.items()}
         else:
             result = run_setting(args.case, setting, rotations=args.rotations,
-                                 scheme=args.scheme, picard_tol=args.picard_tol)
+                                 scheme=args.scheme, picard_tol=args.picard_tol,
+                                 supg_tau=args.supg_tau)
             if comm.rank == 0:
                 save.mkdir(parents=True, exist_ok=True)
                 np.savez(path, **result)
@@ -104,7 +112,8 @@ def main() -> None:
     if comm.rank != 0:
         return
     print(f"case {args.case}, {args.rotations:g} rotation(s), scheme {args.scheme}, "
-          f"{comm.size} rank(s); reference {args.reference}")
+          f"SUPG tau {args.supg_tau}, Picard tol {args.picard_tol:g}, {comm.size} rank(s); "
+          f"reference {args.reference}")
     print("| h_layer:h_bed:dt | dofs/species | steps | Picard/step | wall s | RMS err <a~> | "
           "max err line | mass err | sum drift |")
     print("|---|---|---|---|---|---|---|---|---|")

@@ -15,6 +15,7 @@ Run::
 """
 
 import dolfinx_solver  # noqa: F401  (must precede dolfinx)
+import femseg  # noqa: F401  (one BLAS thread per MPI rank; before NumPy)
 
 import argparse
 from pathlib import Path

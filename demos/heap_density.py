@@ -19,6 +19,7 @@ wall. With ``CI`` set the resolution is reduced.
 """
 
 import dolfinx_solver  # noqa: F401  (must precede dolfinx)
+import femseg  # noqa: F401  (one BLAS thread per MPI rank; before NumPy)
 
 import argparse
 import os

@@ -19,6 +19,7 @@ With ``CI`` set in the environment the resolution is reduced (a smoke test of th
 """
 
 import dolfinx_solver  # noqa: F401  (must precede dolfinx)
+import femseg  # noqa: F401  (one BLAS thread per MPI rank; before NumPy)
 
 import argparse
 import os

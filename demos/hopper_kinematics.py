@@ -11,6 +11,7 @@
 # environment variable ``CI`` set the mesh is coarsened so that the demo finishes in seconds.
 
 import dolfinx_solver  # noqa: F401  (must precede dolfinx / petsc4py)
+import femseg  # noqa: F401  (one BLAS thread per MPI rank; before NumPy)
 
 import argparse
 import os

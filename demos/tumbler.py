@@ -24,6 +24,7 @@ A killed run continues with ``--resume`` (or ``femseg run --resume demos/tumbler
 """
 
 import dolfinx_solver  # noqa: F401  (must precede dolfinx)
+import femseg  # noqa: F401  (one BLAS thread per MPI rank; before NumPy)
 
 import argparse
 import os

@@ -1,1 +1,12 @@
+"""femseg: finite-element prediction of size and density segregation in granular flows.
 
+Importing femseg pins OpenMP/OpenBLAS to one thread per process unless the user has set these
+variables: MPI ranks already occupy the cores, and threaded BLAS calls on every rank
+oversubscribe them (measured: a 2-rank tumbler step 2.2x slower). It takes effect when femseg is
+imported before NumPy, which the demos and benchmarks do.
+"""
+
+import os
+
+for _variable in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_variable, "1")

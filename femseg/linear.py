@@ -3,6 +3,13 @@
 Mirrors :class:`dolfinx.fem.petsc.LinearProblem` (compile in ``__init__``, assemble and solve in
 :meth:`LinearSolver.solve`), but keeps the matrix, vector and KSP for reuse across species, Picard
 iterations and time steps, and raises :class:`~femseg.errors.FemsegError` when the KSP diverges.
+
+Split operators: when ``a = a_base + a_update`` with ``a_base`` shared by many solves (all species
+of a step) and ``a_update`` cheap and changing (a species' segregation term), the solver keeps
+``A_base`` assembled once (:meth:`LinearSolver.assemble_base`) and forms each operator as
+``A = A_base + A_update`` (:meth:`LinearSolver.update_matrix`: a matrix copy plus the assembly of
+``a_update`` only). With ``precondition_with_base`` the iterative preconditioner is built from
+``A_base`` once and reused for every species and Picard iteration.
 """
 
 from __future__ import annotations
@@ -57,6 +64,8 @@ class LinearSolver:
         petsc_options: dict[str, object] | None = None,
         prefix: str = "femseg_species",
         form_compiler_options: dict | None = None,
+        a_update: ufl.Form | None = None,
+        precondition_with_base: bool = False,
     ) -> None:
         self.a = fem.form(a, form_compiler_options=form_compiler_options)
         self.L = fem.form(L, form_compiler_options=form_compiler_options)
@@ -65,11 +74,19 @@ class LinearSolver:
         self.A = fem_petsc.create_matrix(self.a)
         self.b = fem_petsc.create_vector(fem.extract_function_spaces(self.L))
         self.ksp = PETSc.KSP().create(comm)
+        kind = "direct" if self.a.mesh.topology.dim == 1 else "iterative"
+        self.a_update = None
+        self.A_base = None
+        if a_update is not None:
+            if self.bcs:
+                raise ValueError("split operators are not combined with Dirichlet conditions")
+            self.a_update = fem.form(a_update, form_compiler_options=form_compiler_options)
+            self.A_base = fem_petsc.create_matrix(self.a)
+            self.assemble_matrix()  # an assembled A, so the SAME_NONZERO_PATTERN copy applies
         self.ksp.setOperators(self.A)
         self.prefix = f"{prefix}_{next(_prefix_counter)}_"
         self.ksp.setOptionsPrefix(self.prefix)
         options = PETSc.Options()
-        kind = "direct" if self.a.mesh.topology.dim == 1 else "iterative"
         merged = default_petsc_options(comm.size, kind=kind)
         merged.update(petsc_options or {})
         for key, value in merged.items():
@@ -77,6 +94,11 @@ class LinearSolver:
         self.ksp.setFromOptions()
         for key in merged:
             del options[self.prefix + key]
+        krylov = self.ksp.getType() != PETSc.KSP.Type.PREONLY
+        # Krylov solves start from ``out`` (the caller's best guess: the previous iterate).
+        self.ksp.setInitialGuessNonzero(krylov)
+        if precondition_with_base and self.A_base is not None and krylov:
+            self.ksp.setOperators(self.A, self.A_base)
         self.iterations = 0
 
     def assemble_matrix(self) -> None:
@@ -85,27 +107,48 @@ class LinearSolver:
         fem_petsc.assemble_matrix(self.A, self.a, bcs=self.bcs)
         self.A.assemble()
 
-    def assemble_vector(self) -> None:
-        """Re-assemble the right-hand side, with lifting of the Dirichlet data."""
-        with self.b.localForm() as b_local:
-            b_local.set(0.0)
-        fem_petsc.assemble_vector(self.b, self.L)
-        if self.bcs:
-            fem_petsc.apply_lifting(self.b, [self.a], bcs=[self.bcs])
-        self.b.ghostUpdate(addv=PETSc.InsertMode.ADD, mode=PETSc.ScatterMode.REVERSE)
-        if self.bcs:
-            fem_petsc.set_bc(self.b, self.bcs)
+    def assemble_base(self) -> None:
+        """Assemble the shared part ``A_base`` of a split operator."""
+        self.A_base.zeroEntries()
+        fem_petsc.assemble_matrix(self.A_base, self.a)
+        self.A_base.assemble()
 
-    def solve(self, out: fem.Function, *, reassemble_matrix: bool = True) -> int:
+    def update_matrix(self) -> None:
+        """A = A_base + A_update with the current coefficients of ``a_update``."""
+        self.A_base.copy(self.A, structure=PETSc.Mat.Structure.SAME_NONZERO_PATTERN)
+        fem_petsc.assemble_matrix(self.A, self.a_update)
+        self.A.assemble()
+
+    def assemble_vector(self, b: PETSc.Vec | None = None) -> PETSc.Vec:
+        """Re-assemble the right-hand side (into ``b``, default ``self.b``) with Dirichlet lifting."""
+        b = self.b if b is None else b
+        with b.localForm() as b_local:
+            b_local.set(0.0)
+        fem_petsc.assemble_vector(b, self.L)
+        if self.bcs:
+            fem_petsc.apply_lifting(b, [self.a], bcs=[self.bcs])
+        b.ghostUpdate(addv=PETSc.InsertMode.ADD, mode=PETSc.ScatterMode.REVERSE)
+        if self.bcs:
+            fem_petsc.set_bc(b, self.bcs)
+        return b
+
+    def solve(self, out: fem.Function, *, reassemble_matrix: bool = True,
+              rhs: PETSc.Vec | None = None) -> int:
         """Assemble and solve into ``out``; return the KSP iteration count.
+
+        Args:
+            out: solution Function; its values are the initial guess of a Krylov solve.
+            reassemble_matrix: re-assemble ``A`` first (``a``, or ``A_base + a_update`` if split).
+            rhs: an already assembled right-hand side (default: assemble ``L`` now).
 
         Raises:
             FemsegError: if the KSP does not converge (field ``numerics.linear_solver``).
         """
         if reassemble_matrix:
-            self.assemble_matrix()
-        self.assemble_vector()
-        self.ksp.solve(self.b, out.x.petsc_vec)
+            self.update_matrix() if self.a_update is not None else self.assemble_matrix()
+        if rhs is None:
+            rhs = self.assemble_vector()
+        self.ksp.solve(rhs, out.x.petsc_vec)
         reason = self.ksp.getConvergedReason()
         if reason <= 0:
             raise FemsegError(
@@ -123,3 +166,5 @@ class LinearSolver:
         self.ksp.destroy()
         self.A.destroy()
         self.b.destroy()
+        if self.A_base is not None:
+            self.A_base.destroy()

@@ -10,6 +10,17 @@ w_p; since S is antisymmetric, sum_i w_p,i c_i = 0 at convergence and sum_i c_i 
 which treats species symmetrically and makes the drift an independent check of the discretisation;
 ``closure="eliminate"`` solves n - 1 species and sets c_n = 1 - sum of the others (eq. 2.16), which
 puts the whole discretisation error of sum c into the last species. BENCHMARKS.md compares both.
+
+Split assembly (default whenever tau is species-independent, ``supg`` ``"bulk"``/``"off"``, and
+there are no Dirichlet conditions): the step operator is ``A_base + theta A_seg[w_p,i]``
+(:func:`~femseg.forms.transport.species_step_form` with ``split=True``). ``A_base`` (mass, bulk
+advection, diffusion, SUPG, ALE, boundaries) is assembled once per step for all species, each
+species' right-hand side once per step (it depends only on earlier levels), and a Picard
+iteration assembles only the segregation term of each species. ``split=False`` assembles the
+whole operator for every species and iteration; the two paths give the same solution to the
+Picard tolerance (``tests/test_split_assembly.py``). With ``precompute_segregation`` (fixed mesh
+and kinematics) the segregation matrices are not assembled at all but formed as ``T s_i`` from a
+precomputed linear map (:mod:`femseg.segregation_operator`).
 """
 
 from __future__ import annotations
@@ -22,11 +33,13 @@ from dataclasses import dataclass
 import numpy as np
 import ufl
 from dolfinx import fem
+from ufl.algorithms.analysis import extract_constants
 from mpi4py import MPI
 
 from femseg.errors import FemsegError, require_choice, require_int, require_positive, require_range
 from femseg.forms.transport import SCHEMES, SpeciesData, TransportTerms, species_step_form
 from femseg.linear import LinearSolver
+from femseg.segregation_operator import SegregationOperator
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -70,6 +83,13 @@ class SpeciesSystem:
         petsc_options: merged into the default KSP options.
         quadrature_degree: explicit quadrature degree for every integral.
         closure: ``"all"`` (solve n species) or ``"eliminate"`` (solve n - 1, c_n = 1 - sum).
+        split: split assembly (see the module docstring); default: whenever it applies.
+        precondition_with_base: build the iterative preconditioner once per step from the shared
+            operator (split assembly, Krylov solvers only).
+        precompute_segregation: form each species' segregation matrix from a precomputed linear
+            map of its segregation sum (:class:`~femseg.segregation_operator.SegregationOperator`).
+            Valid only while the mesh and every other coefficient of the segregation term
+            (velocity, shear rate, layer indicator, D) stay fixed; a changed dt is detected.
     """
 
     def __init__(
@@ -90,6 +110,9 @@ class SpeciesSystem:
         quadrature_degree: int = 4,
         closure: str = "all",
         prefix: str = "species",
+        split: bool | None = None,
+        precondition_with_base: bool = True,
+        precompute_segregation: bool = False,
     ) -> None:
         self.closure = require_choice("numerics.closure", closure, ("all", "eliminate"))
         require_choice("numerics.scheme", scheme, SCHEMES)
@@ -145,6 +168,19 @@ class SpeciesSystem:
             self._c_dirichlet = fem.Function(V, name="c_D")
             self.bcs = [fem.dirichletbc(self._c_dirichlet, np.asarray(dirichlet_dofs, np.int32))]
             self.dirichlet = zeros.copy()
+        splittable = terms.supg != "full" and dirichlet_dofs is None
+        if split and not splittable:
+            raise FemsegError("numerics.split", "split assembly needs supg 'bulk' or 'off' and no "
+                              "Dirichlet conditions", "split = false")
+        self.split = splittable if split is None else bool(split)
+        if precompute_segregation and not self.split:
+            raise FemsegError("numerics.precompute_segregation", "needs split assembly",
+                              "supg 'bulk' or 'off', no Dirichlet conditions")
+        self._precompute = precompute_segregation
+        self._operators: dict[str, tuple[SegregationOperator, float]] = {}
+        self._seg_uses_dt: dict[str, bool] = {}
+        self._precondition_with_base = precondition_with_base
+        self._rhs: list = []
         self._solvers: dict[str, LinearSolver] = {}
         self.iterations: list[int] = []
         self.linear_iterations = 0
@@ -152,15 +188,39 @@ class SpeciesSystem:
     # -- assembly -------------------------------------------------------------------------------
     def _solver(self, scheme: str) -> LinearSolver:
         if scheme not in self._solvers:
-            a, L = species_step_form(
+            forms = species_step_form(
                 self.V, self.terms, self.data, scheme=scheme, dt=self.dt,
-                mass=self.mass, mass_old=self.mass_old,
+                mass=self.mass, mass_old=self.mass_old, split=self.split,
             )
+            a, L = forms[0], forms[-1]
             self._solvers[scheme] = LinearSolver(
                 a, L, bcs=self.bcs, petsc_options=self._petsc_options,
-                prefix=f"{self._prefix}_{scheme}",
+                prefix=f"{self._prefix}_{scheme}", a_update=forms[1] if self.split else None,
+                precondition_with_base=self._precondition_with_base,
             )
+            if self.split:  # tau carries dt (transient SUPG): the segregation map depends on dt
+                self._seg_uses_dt[scheme] = self.dt is not None and any(
+                    c is self.dt for c in extract_constants(forms[1]))
+            if self.split and not self._rhs:
+                self._rhs = [self._solvers[scheme].b.duplicate() for _ in range(self.n)]
         return self._solvers[scheme]
+
+    def _operator(self, scheme: str) -> SegregationOperator | None:
+        """The precomputed segregation operator of ``scheme`` (rebuilt if its dt changed)."""
+        if not self._precompute:
+            return None
+        solver = self._solver(scheme)
+        dt = float(self.dt.value) if self.dt is not None else 0.0
+        entry = self._operators.get(scheme)
+        if entry is not None and (entry[1] == dt or not self._seg_uses_dt[scheme]):
+            return entry[0]
+        if entry is not None:
+            entry[0].destroy()
+        op = SegregationOperator(solver.a, solver.a_update, self.data.seg)
+        krylov = solver.ksp.getType() != "preonly"
+        solver.ksp.setOperators(op.A, op.P if self._precondition_with_base and krylov else op.A)
+        self._operators[scheme] = (op, dt)
+        return op
 
     def segregation_sum(self, C: np.ndarray) -> np.ndarray:
         """s_i = sum_j S_ij c_j at every dof (w_p,i = gamma_dot s_i, eq. 2.5/3.6), (ndofs, n)."""
@@ -203,12 +263,28 @@ class SpeciesSystem:
         opts = self.picard
         C_new = np.empty_like(C_iter)
         change = np.inf
-        for k in range(1, opts.max_iterations + 1):
+        solved = self.n if self.closure == "all" else self.n - 1
+        operator = self._operator(scheme) if self.split else None
+        if self.split:  # shared operator and right-hand sides: once per step
+            operator.set_base() if operator is not None else solver.assemble_base()
             W = self.segregation_sum(C_iter)
-            solved = self.n if self.closure == "all" else self.n - 1
             for i in range(solved):
                 self._load_species(i, W, W_old)
-                self.linear_iterations += solver.solve(self.c)
+                solver.assemble_vector(self._rhs[i])
+        for k in range(1, opts.max_iterations + 1):
+            W = self.segregation_sum(C_iter)
+            for i in range(solved):
+                self.c.x.array[:] = C_iter[:, i]  # initial guess of the Krylov solve
+                if operator is not None:
+                    operator.set_species(W[:, i])
+                    self.linear_iterations += solver.solve(self.c, rhs=self._rhs[i],
+                                                           reassemble_matrix=False)
+                elif self.split:
+                    self.data.seg.x.array[:] = W[:, i]
+                    self.linear_iterations += solver.solve(self.c, rhs=self._rhs[i])
+                else:
+                    self._load_species(i, W, W_old)
+                    self.linear_iterations += solver.solve(self.c)
                 C_new[:, i] = self.c.x.array
                 if opts.gauss_seidel:  # later species see the new c_i in their w_p
                     W += np.outer(C_new[:, i] - C_iter[:, i], self.S[:, i])

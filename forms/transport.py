@@ -68,6 +68,7 @@ __all__ = [
     "TransportTerms",
     "diffusion_tensor",
     "galerkin_operator",
+    "segregation_operator",
     "strong_residual",
     "supg_tau",
     "species_step_form",
@@ -204,39 +205,28 @@ def supg_tau(a, terms: TransportTerms, h, *, mass=None, dt=None):
     return 1.0 / ufl.sqrt(inv2 + 1e-300)
 
 
-def species_step_form(
-    V: fem.FunctionSpace,
-    terms: TransportTerms,
-    data: SpeciesData,
-    *,
-    scheme: str,
-    dt: fem.Constant | None = None,
-    mass: ufl.core.expr.Expr | None = None,
-    mass_old: ufl.core.expr.Expr | None = None,
-) -> tuple[ufl.Form, ufl.Form]:
-    """Bilinear and linear forms (a, L) of one linearised step for one species.
+def segregation_operator(c, v, terms: TransportTerms, wp, *, supg_weight=None):
+    """The new-level segregation part of the operator: -chi w_p c n_hat . grad v (eq. 3.1).
 
-    Args:
-        V: scalar concentration space.
-        terms: species-independent operator ingredients.
-        data: species data Functions (overwritten per species before assembly).
-        scheme: ``"steady"``, ``"euler"`` (backward Euler), ``"cn"`` (Crank–Nicolson), ``"bdf2"``.
-        dt: time step (or x~ step when marching) as a Constant; required unless steady.
-        mass: mass weight m at the new level (default 1); ``u~`` when marching in x~.
-        mass_old: mass weight at the old level (default: ``mass``).
-
-    Returns:
-        ``(a, L)`` with the species concentration as the trial function.
+    With ``supg_weight`` = tau (a . grad v) (species-independent, ``supg="bulk"``), the matching
+    SUPG term tau div(chi w_p n_hat c) (a . grad v) is added. The operator is linear in w_p, so a
+    step's matrix is A_base + theta * A_seg[w_p] with A_base shared by all species.
     """
-    require_choice("numerics.scheme", scheme, SCHEMES)
-    if scheme != "steady" and dt is None:
-        raise FemsegError("numerics.dt", f"scheme {scheme!r} needs a time step", "a Constant > 0")
-    if scheme == "bdf2" and data.c_older is None:
-        raise FemsegError("numerics.scheme", "bdf2 needs the level n-1 (SpeciesData.c_older)")
+    flux = terms.layer_indicator * wp * terms.normal
+    G = -c * ufl.dot(flux, ufl.grad(v)) * terms.dx
+    if supg_weight is not None:
+        G += ufl.div(flux * c) * supg_weight * terms.dx
+    return G
+
+
+def _step_residual(V, terms: TransportTerms, data: SpeciesData, wp, *, scheme: str, dt, mass,
+                   mass_old) -> tuple[ufl.Form, ufl.core.expr.Expr | None]:
+    """Residual form F(c, v) of one step with new-level percolation speed ``wp``.
+
+    Returns ``(F, supg_weight)`` where ``supg_weight`` = tau (a . grad v), or None without SUPG.
+    """
     c, v = ufl.TrialFunction(V), ufl.TestFunction(V)
-    mesh = V.mesh
-    h = ufl.CellDiameter(mesh)
-    wp = terms.shear_rate * data.seg
+    h = ufl.CellDiameter(V.mesh)
     m = 1.0 if mass is None else mass
     m_old = m if mass_old is None else mass_old
     a_vel = _advective_velocity(terms, wp)
@@ -266,6 +256,55 @@ def species_step_form(
         tau_args = {}
     if terms.supg == "bulk":
         a_vel = _advective_velocity(terms, 0.0)
+    weight = None
     if terms.supg in ("full", "bulk"):
-        F += supg_tau(a_vel, terms, h, **tau_args) * R * ufl.dot(a_vel, ufl.grad(v)) * terms.dx
-    return ufl.system(F)
+        weight = supg_tau(a_vel, terms, h, **tau_args) * ufl.dot(a_vel, ufl.grad(v))
+        F += R * weight * terms.dx
+    return F, weight
+
+
+def species_step_form(
+    V: fem.FunctionSpace,
+    terms: TransportTerms,
+    data: SpeciesData,
+    *,
+    scheme: str,
+    dt: fem.Constant | None = None,
+    mass: ufl.core.expr.Expr | None = None,
+    mass_old: ufl.core.expr.Expr | None = None,
+    split: bool = False,
+) -> tuple[ufl.Form, ...]:
+    """Bilinear and linear forms (a, L) of one linearised step for one species.
+
+    Args:
+        V: scalar concentration space.
+        terms: species-independent operator ingredients.
+        data: species data Functions (overwritten per species before assembly).
+        scheme: ``"steady"``, ``"euler"`` (backward Euler), ``"cn"`` (Crank–Nicolson), ``"bdf2"``.
+        dt: time step (or x~ step when marching) as a Constant; required unless steady.
+        mass: mass weight m at the new level (default 1); ``u~`` when marching in x~.
+        mass_old: mass weight at the old level (default: ``mass``).
+        split: return ``(a_base, a_seg, L)`` with ``a = a_base + a_seg``: ``a_base`` does not
+            depend on the species' segregation sum and ``a_seg`` is linear in it (only for
+            ``supg`` ``"bulk"``/``"off"``, where tau and ``L`` are species-independent too).
+
+    Returns:
+        ``(a, L)`` (or ``(a_base, a_seg, L)``) with the species concentration as trial function.
+    """
+    require_choice("numerics.scheme", scheme, SCHEMES)
+    if scheme != "steady" and dt is None:
+        raise FemsegError("numerics.dt", f"scheme {scheme!r} needs a time step", "a Constant > 0")
+    if scheme == "bdf2" and data.c_older is None:
+        raise FemsegError("numerics.scheme", "bdf2 needs the level n-1 (SpeciesData.c_older)")
+    wp = terms.shear_rate * data.seg
+    step = {"scheme": scheme, "dt": dt, "mass": mass, "mass_old": mass_old}
+    if not split:
+        return ufl.system(_step_residual(V, terms, data, wp, **step)[0])
+    if terms.supg == "full":
+        raise FemsegError("numerics.supg", "the split operator needs a species-independent tau",
+                          "'bulk' or 'off'")
+    F0, weight = _step_residual(V, terms, data, 0.0, **step)
+    a_base, L = ufl.system(F0)
+    theta = 0.5 if scheme == "cn" else 1.0
+    c, v = ufl.TrialFunction(V), ufl.TestFunction(V)
+    return a_base, theta * segregation_operator(c, v, terms, wp, supg_weight=weight), L

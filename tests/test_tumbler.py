@@ -101,6 +101,25 @@ def test_conservation_and_sum_over_a_short_run():
     assert -0.02 < lo and hi < 1.02
 
 
+@pytest.mark.parametrize("supg_tau", ["steady", "transient"])
+def test_precomputed_split_and_whole_assembly_agree(supg_tau):
+    """Three assembly paths of the same discrete problem give the same state to 1e-9."""
+    model = _model(mixture={"distribution": "uniform", "d_alpha": 0.25})
+    states = []
+    for assembly in tumbler.ASSEMBLY_MODES:
+        problem = tumbler.TumblerProblem(model, **COARSE, dt=0.05, supg_tau=supg_tau,
+                                         assembly=assembly, picard=PicardOptions(tol=1e-11))
+        system = problem.system
+        system.set_state(problem.well_mixed())
+        TimeStepper(system, StepControl(scheme="cn", dt=0.05)).run(0.5)
+        states.append(system.C_old[: system.n_owned].copy())
+    spread = MPI.COMM_WORLD.allreduce(np.ptp(states[0], axis=0).max(), op=MPI.MAX)
+    worst = MPI.COMM_WORLD.allreduce(max(np.abs(s - states[0]).max() for s in states[1:]),
+                                     op=MPI.MAX)
+    assert spread > 0.1  # segregated, so agreement is not trivial
+    assert worst < 1e-9
+
+
 def _smearing(h_layer, h_bed, dt, scheme="cn"):
     """Relative L2 change of a banded pattern c(psi) over one rotation (S = 0, D = 0).
 

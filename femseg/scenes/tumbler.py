@@ -71,7 +71,7 @@ from mpi4py import MPI
 
 from femseg import groups
 from femseg.config import OUTPUTS, Field, Params, Section, register_schema, to_jsonable, validate
-from femseg.errors import FemsegError, require_range
+from femseg.errors import FemsegError, require_choice, require_range
 from femseg.forms.transport import TransportTerms
 from femseg.kinematics.tumbler import TUMBLER_EPS_DEFAULT, TumblerKinematics
 from femseg.meshes.tumbler import TumblerMesh, build_tumbler_mesh
@@ -95,6 +95,8 @@ __all__ = [
     "steady_change",
     "stream_function",
 ]
+
+ASSEMBLY_MODES = ("precomputed", "split", "whole")
 
 SCHEMA = Section(
     "tumbler",
@@ -142,6 +144,9 @@ SCHEMA = Section(
         Field("supg_tau", str, default="transient", choices=("transient", "steady"),
               doc="steady: tau without its 2/dt term, so the spatial scheme does not change "
                   "with dt (lets the adaptive step grow)"),
+        Field("assembly", str, default="precomputed", choices=ASSEMBLY_MODES,
+              doc="species matrices: precomputed segregation map (fastest), split (shared "
+                  "operator + segregation term) or whole form (all three agree)"),
         Field("picard_tol", float, default=1e-8, lo=0.0, lo_open=True),
         Field("picard_max", int, default=50, lo=1),
         Field("quadrature_degree", int, default=2, lo=1, hi=8),
@@ -367,6 +372,9 @@ class TumblerProblem:
         dt: initial or fixed step in t~.
         supg: SUPG mode of the core form (``"bulk"`` keeps sum c = 1).
         supg_tau: ``"transient"`` (tau with its 2/dt term) or ``"steady"`` (step-independent).
+        assembly: ``"precomputed"`` (segregation matrices from a precomputed linear map, valid
+            here because mesh and kinematics are fixed), ``"split"`` or ``"whole"`` (see
+            :class:`~femseg.species.SpeciesSystem`).
         picard: Picard options.
         quadrature_degree: explicit quadrature degree.
         comm: communicator.
@@ -374,9 +382,10 @@ class TumblerProblem:
 
     def __init__(self, model: TumblerModel, *, h_layer: float, h_bed: float, scheme: str = "cn",
                  dt: float = 1e-3, supg: str = "bulk", supg_tau: str = "transient",
-                 picard: PicardOptions = PicardOptions(), quadrature_degree: int = 2,
-                 comm: MPI.Comm = MPI.COMM_WORLD) -> None:
+                 assembly: str = "precomputed", picard: PicardOptions = PicardOptions(),
+                 quadrature_degree: int = 2, comm: MPI.Comm = MPI.COMM_WORLD) -> None:
         kin = model.kinematics
+        require_choice("numerics.assembly", assembly, ASSEMBLY_MODES)
         if h_layer > kin.eps:
             raise FemsegError("numerics.h_layer", f"got {h_layer:g}, thicker than the layer",
                               f"(0, eps = {kin.eps:g}]")
@@ -404,7 +413,8 @@ class TumblerProblem:
         self.system = SpeciesSystem(
             self.V, terms, segregation=model.segregation, scheme=scheme,
             dt=fem.Constant(msh, dt), picard=picard, quadrature_degree=quadrature_degree,
-            prefix="tumbler",
+            prefix="tumbler", split=assembly != "whole" and supg != "full",
+            precompute_segregation=assembly == "precomputed" and supg != "full",
         )
         self.integrals = SpeciesIntegrals(self.system, facets={})
         self.mean = fem.Function(self.V, name="mean_a")
@@ -511,7 +521,8 @@ def run(config: Mapping[str, Any], out: OutputDir, *, comm: MPI.Comm, quiet: boo
     nm, rn = p.numerics, p.run
     problem = TumblerProblem(
         model, h_layer=nm.h_layer, h_bed=nm.h_bed, scheme=nm.scheme, dt=nm.dt, supg=nm.supg,
-        supg_tau=nm.supg_tau, picard=PicardOptions(tol=nm.picard_tol, max_iterations=nm.picard_max),
+        supg_tau=nm.supg_tau, assembly=nm.assembly,
+        picard=PicardOptions(tol=nm.picard_tol, max_iterations=nm.picard_max),
         quadrature_degree=nm.quadrature_degree, comm=comm,
     )
     system = problem.system

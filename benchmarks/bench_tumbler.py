@@ -8,8 +8,11 @@ one given with ``--reference``, normally the finest run), in units of a~.
 
 Usage (serial or ``mpirun -n 2``)::
 
-    python benchmarks/bench_tumbler.py --case bidisperse --reference 0.01:0.01:0.0025 \\
-        --settings 0.04:0.08:0.02 0.02:0.04:0.01 0.01:0.01:0.001 --save /tmp/tumbler_bench
+    python benchmarks/bench_tumbler.py --case bidisperse --reference 0.005:0.01:0.0025 \\
+        --settings 0.04:0.08:0.04 0.01:0.02:0.02 0.01:0.01:0.001 --save /tmp/tumbler_bench
+
+A step ``tolX`` (e.g. ``0.01:0.02:tol1e-3``) runs the adaptive controller (step doubling, RMS
+error estimate) to tolerance X from dt = 0.01 instead of a fixed step.
 
 Samples of every run are saved to ``--save/<case>_<setting>.npz``; a setting whose file exists
 is not rerun (so the reference is computed once). Results: benchmarks/results/tumbler.md.
@@ -46,19 +49,26 @@ def cloud() -> np.ndarray:
 
 
 def run_setting(case: str, setting: str, *, rotations: float, scheme: str, picard_tol: float,
-                supg_tau: str):
-    h_layer, h_bed, dt = (float(v) for v in setting.split(":"))
+                supg_tau: str, sweeps: int | None, closure: str = "all"):
+    h_layer, h_bed, step = setting.split(":")
+    h_layer, h_bed = float(h_layer), float(h_bed)
+    adaptive = step.startswith("tol")  # "tol1e-3": adaptive CN to RMS tolerance 1e-3
+    tol = float(step[3:]) if adaptive else 1e-3
+    dt = 0.01 if adaptive else float(step)
     model = tumbler.build_model(validate({"mixture": CASES[case]}, tumbler.SCHEMA))
     comm = MPI.COMM_WORLD
     comm.barrier()
     start = time.perf_counter()
     problem = tumbler.TumblerProblem(model, h_layer=h_layer, h_bed=h_bed, scheme=scheme, dt=dt,
-                                     supg_tau=supg_tau, picard=PicardOptions(tol=picard_tol))
+                                     supg_tau=supg_tau,
+                                     picard=PicardOptions(tol=picard_tol, sweeps=sweeps),
+                                     closure=closure)
     system = problem.system
     system.set_state(problem.well_mixed())
     mass0 = problem.integrals.mass(system.C)
     setup = time.perf_counter() - start
-    stats = TimeStepper(system, StepControl(scheme=scheme, dt=dt)).run(2 * math.pi * rotations)
+    control = StepControl(scheme=scheme, dt=dt, adaptive=adaptive, tol=tol, norm="rms")
+    stats = TimeStepper(system, control).run(2 * math.pi * rotations)
     comm.barrier()
     wall = time.perf_counter() - start
     mean = problem.mean_property(system.C_old)
@@ -85,17 +95,26 @@ def main() -> None:
     parser.add_argument("--scheme", default="cn")
     parser.add_argument("--picard-tol", type=float, default=1e-8)
     parser.add_argument("--supg-tau", choices=("steady", "transient"), default="steady")
+    parser.add_argument("--picard-sweeps", type=int, default=0,
+                        help="fixed Picard sweeps per step (0: iterate to --picard-tol)")
+    parser.add_argument("--closure", choices=("all", "eliminate"), default="all")
     parser.add_argument("--save", default="/tmp/tumbler_bench")
     args = parser.parse_args()
     comm = MPI.COMM_WORLD
     save = Path(args.save)
     rows = []
-    for setting in [args.reference, *args.settings]:
+    for k, setting in enumerate([args.reference, *args.settings]):
+        is_reference = k == 0  # always iterated to the Picard tolerance
+        sweeps = None if is_reference else (args.picard_sweeps or None)
         key = f"{args.case}_{args.scheme}_{args.supg_tau}_tol{args.picard_tol:g}"
-        path = save / f"{key}_{setting.replace(':', '_')}_np{comm.size}.npz"
-        if setting == args.reference and not path.is_file():  # a reference from any rank count
-            path = next(iter(sorted(save.glob(f"{key}_{setting.replace(':', '_')}_np*.npz"))),
-                        path)
+        if sweeps:
+            key += f"_sweeps{sweeps}"
+        if args.closure != "all" and not is_reference:
+            key += f"_{args.closure}"
+        name = f"{key}_{setting.replace(':', '_')}"
+        path = save / f"{name}_np{comm.size}.npz"
+        if is_reference and not path.is_file():  # a reference from any rank count
+            path = next(iter(sorted(save.glob(f"{name}_np*.npz"))), path)
         if path.is_file():
             with np.load(path) as data:
                 result = {k: data[k] for k in data.files}
@@ -103,7 +122,8 @@ def main() -> None:
         else:
             result = run_setting(args.case, setting, rotations=args.rotations,
                                  scheme=args.scheme, picard_tol=args.picard_tol,
-                                 supg_tau=args.supg_tau)
+                                 supg_tau=args.supg_tau, sweeps=sweeps,
+                                 closure="all" if is_reference else args.closure)
             if comm.rank == 0:
                 save.mkdir(parents=True, exist_ok=True)
                 np.savez(path, **result)
@@ -112,7 +132,8 @@ def main() -> None:
     if comm.rank != 0:
         return
     print(f"case {args.case}, {args.rotations:g} rotation(s), scheme {args.scheme}, "
-          f"SUPG tau {args.supg_tau}, Picard tol {args.picard_tol:g}, {comm.size} rank(s); "
+          f"SUPG tau {args.supg_tau}, Picard tol {args.picard_tol:g}, "
+          f"sweeps {args.picard_sweeps or 'to tol'}, closure {args.closure}, {comm.size} rank(s); "
           f"reference {args.reference}")
     print("| h_layer:h_bed:dt | dofs/species | steps | Picard/step | wall s | RMS err <a~> | "
           "max err line | mass err | sum drift |")

@@ -1,5 +1,7 @@
 """The segregation matrix of every species as one precomputed linear map of its segregation sum.
 
+(:class:`PrecomputedStep` applies the same idea to both sides of a step.)
+
 In a species step the operator is ``A_i = A_base + A_seg[s_i]`` (eq. 3.1 with w_p,i =
 gamma_dot s_i, eq. 3.6; :func:`femseg.forms.transport.species_step_form` with ``split=True``).
 ``A_seg[s]`` is linear in the P1 segregation sum ``s``; on a fixed mesh with fixed kinematics its
@@ -23,10 +25,14 @@ import dolfinx_solver  # noqa: F401  (must precede dolfinx / petsc4py)
 
 import numpy as np
 import scipy.sparse as sp
+import ufl
 from dolfinx import fem
+from dolfinx.fem import petsc as fem_petsc
 from petsc4py import PETSc
+from ufl.algorithms import expand_derivatives
+from ufl.algorithms.analysis import extract_constants
 
-__all__ = ["SegregationOperator", "distance2_colouring"]
+__all__ = ["PrecomputedStep", "SegregationOperator", "distance2_colouring"]
 
 
 def distance2_colouring(cells: np.ndarray, n_nodes: int) -> np.ndarray:
@@ -133,11 +139,11 @@ class SegregationOperator:
         p = np.repeat(cells, k, axis=1).reshape(-1, k, k)
         q = np.tile(cells, (1, k)).reshape(-1, k, k)
         pos = self._position(p.ravel(), q.ravel()).reshape(-1, k * k)
-        pairs = np.unique(np.column_stack([np.repeat(pos, k, axis=1).ravel(),
-                                           np.tile(cells, (1, k * k)).ravel()]), axis=0)
-        values = by_colour[colour[pairs[:, 1]], pairs[:, 0]]
-        return sp.csr_matrix((values, (pairs[:, 0], pairs[:, 1])),
-                             shape=(self._cols.size, self._n))
+        keys = np.unique(np.repeat(pos, k, axis=1).ravel() * self._n
+                         + np.tile(cells, (1, k * k)).ravel())
+        entry, node = np.divmod(keys, self._n)
+        values = by_colour[colour[node], entry]
+        return sp.csr_matrix((values, (entry, node)), shape=(self._cols.size, self._n))
 
     def _position(self, p: np.ndarray, q: np.ndarray) -> np.ndarray:
         """Index of entry (row of dof p, column of dof q) in the local CSR value array."""
@@ -161,3 +167,106 @@ class SegregationOperator:
         """Free the PETSc matrices."""
         self.A.destroy()
         self.P.destroy()
+
+
+class PrecomputedStep:
+    """Both sides of a species step from precomputed maps: no element kernels after set-up.
+
+    The step reads ``A(s_i) c_i = b_i`` with ``A(s) = A_base + A_seg[s]`` (this class's ``lhs``)
+    and ``b_i = B(s_old,i) c_old,i (+ B_older c_older,i for BDF2)``, where
+    ``B(s_old) = dL/dc_old`` is the old-level operator (linear in the old segregation sum for
+    Crank–Nicolson) obtained by differentiating the UFL linear form: ``L`` is linear in the old
+    levels, so the right-hand side is an exact matrix-vector product. The shared parts are
+    re-assembled only when dt changes (a dt-dependent tau also rebuilds the maps).
+
+    Args:
+        a_base, a_seg, L: the split UFL forms of one scheme (``species_step_form(split=True)``).
+        data: the species data Functions the forms read.
+        dt: the step Constant.
+    """
+
+    def __init__(self, a_base, a_seg, L, data, dt: fem.Constant | None) -> None:
+        self._data, self._dt = data, dt
+        V = data.seg.function_space
+        trial = ufl.TrialFunction(V)
+        self._ufl = {"lhs": (a_base, a_seg, data.seg)}
+        old = ufl.derivative(L, data.c_old, trial)
+        if data.seg_old is not None and data.seg_old in old.coefficients():
+            old_base = ufl.replace(old, {data.seg_old: ufl.as_ufl(0.0)})
+            # old is affine in seg_old: its seg part is the derivative along seg_old itself
+            old_seg = expand_derivatives(ufl.derivative(old, data.seg_old, data.seg_old))
+            self._ufl["rhs"] = (old_base, old_seg, data.seg_old)
+        else:
+            self._ufl["rhs"] = (old, None, None)
+        self._older = None
+        if data.c_older is not None and data.c_older in L.coefficients():
+            self._older = fem.form(ufl.derivative(L, data.c_older, trial))
+        seg_forms = [a_seg] + ([self._ufl["rhs"][1]] if self._ufl["rhs"][1] is not None else [])
+        self._uses_dt = dt is not None and any(  # a tau with its 2/dt term
+            c is dt for form in seg_forms for c in extract_constants(form))
+        self._built: float | None = None
+        self.lhs: SegregationOperator | None = None
+        self._rhs: SegregationOperator | fem.Form | None = None
+        self._rhs_matrix: PETSc.Mat | None = None
+        self._older_matrix: PETSc.Mat | None = None
+        self._base_dt: float | None = None
+
+    def prepare(self) -> bool:
+        """Build the maps (first call, or dt changed with a dt-dependent tau) and, if dt changed,
+        the shared parts. Returns True if the operator objects were rebuilt."""
+        dt = float(self._dt.value) if self._dt is not None else 0.0
+        rebuilt = False
+        if self.lhs is None or (self._uses_dt and dt != self._built):
+            self.destroy()
+            a_base, a_seg, seg = self._ufl["lhs"]
+            self.lhs = SegregationOperator(fem.form(a_base), fem.form(a_seg), seg)
+            b_base, b_seg, seg_old = self._ufl["rhs"]
+            if b_seg is not None:
+                self._rhs = SegregationOperator(fem.form(b_base), fem.form(b_seg), seg_old)
+            else:
+                self._rhs = fem.form(b_base)
+                self._rhs_matrix = fem_petsc.create_matrix(self._rhs)
+            if self._older is not None:
+                self._older_matrix = fem_petsc.create_matrix(self._older)
+            self._built, self._base_dt, rebuilt = dt, None, True
+        if dt != self._base_dt:
+            self.lhs.set_base()
+            if isinstance(self._rhs, SegregationOperator):
+                self._rhs.set_base()
+            else:
+                _assemble(self._rhs_matrix, self._rhs)
+            if self._older is not None:
+                _assemble(self._older_matrix, self._older)
+            self._base_dt = dt
+        return rebuilt
+
+    def rhs(self, c_old: np.ndarray, seg_old: np.ndarray | None, c_older: np.ndarray | None,
+            out: PETSc.Vec) -> None:
+        """b = B(s_old) c_old (+ B_older c_older) into ``out`` (local arrays with ghosts)."""
+        x = self._data.c_old
+        x.x.array[:] = c_old
+        if isinstance(self._rhs, SegregationOperator):
+            self._rhs.set_species(seg_old)
+            self._rhs.A.mult(x.x.petsc_vec, out)
+        else:
+            self._rhs_matrix.mult(x.x.petsc_vec, out)
+        if self._older is not None:
+            y = self._data.c_older
+            y.x.array[:] = c_older
+            self._older_matrix.multAdd(y.x.petsc_vec, out, out)
+
+    def destroy(self) -> None:
+        """Free the PETSc objects."""
+        for obj in (self.lhs, self._rhs if isinstance(self._rhs, SegregationOperator) else None):
+            if obj is not None:
+                obj.destroy()
+        for mat in (self._rhs_matrix, self._older_matrix):
+            if mat is not None:
+                mat.destroy()
+        self.lhs = self._rhs = self._rhs_matrix = self._older_matrix = None
+
+
+def _assemble(A: PETSc.Mat, form: fem.Form) -> None:
+    A.zeroEntries()
+    fem_petsc.assemble_matrix(A, form)
+    A.assemble()

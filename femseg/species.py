@@ -33,13 +33,12 @@ from dataclasses import dataclass
 import numpy as np
 import ufl
 from dolfinx import fem
-from ufl.algorithms.analysis import extract_constants
 from mpi4py import MPI
 
 from femseg.errors import FemsegError, require_choice, require_int, require_positive, require_range
 from femseg.forms.transport import SCHEMES, SpeciesData, TransportTerms, species_step_form
 from femseg.linear import LinearSolver
-from femseg.segregation_operator import SegregationOperator
+from femseg.segregation_operator import PrecomputedStep
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -52,15 +51,23 @@ class PicardOptions:
         relaxation: under-relaxation factor omega in (0, 1] (1 = plain Picard).
         gauss_seidel: update the segregation sums with each new species within a sweep
             (Gauss–Seidel ordering; fewer sweeps than the Jacobi ordering).
+        sweeps: if set, take exactly this many sweeps and accept the result without a
+            convergence test. With a time stepper's extrapolated guess, ``sweeps=1`` is the
+            linearly implicit scheme (w_p from c* = c^n + (c^n - c^(n-1)) dt/dt_prev): its
+            linearisation error is O(dt^3) per step, below that of Crank–Nicolson, at a third
+            of the cost; sum_i c_i = 1 then holds to O(dt^2) unless ``closure="eliminate"``.
     """
 
     tol: float = 1e-9
     max_iterations: int = 50
     relaxation: float = 1.0
     gauss_seidel: bool = True
+    sweeps: int | None = None
 
     def __post_init__(self) -> None:
         require_positive("numerics.picard_tol", self.tol)
+        if self.sweeps is not None:
+            require_int("numerics.picard_sweeps", self.sweeps, 1)
         require_int("numerics.picard_max_iterations", self.max_iterations, 1)
         require_range("numerics.relaxation", self.relaxation, 0.0, 1.0, lo_open=True)
 
@@ -86,10 +93,12 @@ class SpeciesSystem:
         split: split assembly (see the module docstring); default: whenever it applies.
         precondition_with_base: build the iterative preconditioner once per step from the shared
             operator (split assembly, Krylov solvers only).
-        precompute_segregation: form each species' segregation matrix from a precomputed linear
-            map of its segregation sum (:class:`~femseg.segregation_operator.SegregationOperator`).
-            Valid only while the mesh and every other coefficient of the segregation term
-            (velocity, shear rate, layer indicator, D) stay fixed; a changed dt is detected.
+        precompute_segregation: form both sides of every species step from precomputed linear
+            maps of the segregation sums (:class:`~femseg.segregation_operator.PrecomputedStep`):
+            no assembly after set-up, the shared parts re-assembled only when dt changes. Valid
+            only while the mesh and every coefficient other than the species data and dt
+            (velocity, shear rate, layer indicator, D, mass weight) stay fixed, on a closed
+            domain (no inflow or source data).
     """
 
     def __init__(
@@ -173,12 +182,13 @@ class SpeciesSystem:
             raise FemsegError("numerics.split", "split assembly needs supg 'bulk' or 'off' and no "
                               "Dirichlet conditions", "split = false")
         self.split = splittable if split is None else bool(split)
-        if precompute_segregation and not self.split:
-            raise FemsegError("numerics.precompute_segregation", "needs split assembly",
-                              "supg 'bulk' or 'off', no Dirichlet conditions")
+        if precompute_segregation and (not self.split or with_inflow or source_space):
+            raise FemsegError("numerics.precompute_segregation",
+                              "needs split assembly and no inflow or source data",
+                              "supg 'bulk' or 'off' on a closed domain without Dirichlet data")
         self._precompute = precompute_segregation
-        self._operators: dict[str, tuple[SegregationOperator, float]] = {}
-        self._seg_uses_dt: dict[str, bool] = {}
+        self._precomputed: dict[str, PrecomputedStep] = {}
+        self._forms: dict[str, tuple] = {}
         self._precondition_with_base = precondition_with_base
         self._rhs: list = []
         self._solvers: dict[str, LinearSolver] = {}
@@ -198,29 +208,24 @@ class SpeciesSystem:
                 prefix=f"{self._prefix}_{scheme}", a_update=forms[1] if self.split else None,
                 precondition_with_base=self._precondition_with_base,
             )
-            if self.split:  # tau carries dt (transient SUPG): the segregation map depends on dt
-                self._seg_uses_dt[scheme] = self.dt is not None and any(
-                    c is self.dt for c in extract_constants(forms[1]))
+            self._forms[scheme] = forms
             if self.split and not self._rhs:
                 self._rhs = [self._solvers[scheme].b.duplicate() for _ in range(self.n)]
         return self._solvers[scheme]
 
-    def _operator(self, scheme: str) -> SegregationOperator | None:
-        """The precomputed segregation operator of ``scheme`` (rebuilt if its dt changed)."""
+    def _precomputed_step(self, scheme: str) -> PrecomputedStep | None:
+        """Precomputed operators of ``scheme`` (built, or rebuilt after a dt change, on demand)."""
         if not self._precompute:
             return None
         solver = self._solver(scheme)
-        dt = float(self.dt.value) if self.dt is not None else 0.0
-        entry = self._operators.get(scheme)
-        if entry is not None and (entry[1] == dt or not self._seg_uses_dt[scheme]):
-            return entry[0]
-        if entry is not None:
-            entry[0].destroy()
-        op = SegregationOperator(solver.a, solver.a_update, self.data.seg)
-        krylov = solver.ksp.getType() != "preonly"
-        solver.ksp.setOperators(op.A, op.P if self._precondition_with_base and krylov else op.A)
-        self._operators[scheme] = (op, dt)
-        return op
+        if scheme not in self._precomputed:
+            self._precomputed[scheme] = PrecomputedStep(*self._forms[scheme], self.data, self.dt)
+        step = self._precomputed[scheme]
+        if step.prepare():
+            krylov = solver.ksp.getType() != "preonly"
+            P = step.lhs.P if self._precondition_with_base and krylov else step.lhs.A
+            solver.ksp.setOperators(step.lhs.A, P)
+        return step
 
     def segregation_sum(self, C: np.ndarray) -> np.ndarray:
         """s_i = sum_j S_ij c_j at every dof (w_p,i = gamma_dot s_i, eq. 2.5/3.6), (ndofs, n)."""
@@ -264,19 +269,24 @@ class SpeciesSystem:
         C_new = np.empty_like(C_iter)
         change = np.inf
         solved = self.n if self.closure == "all" else self.n - 1
-        operator = self._operator(scheme) if self.split else None
-        if self.split:  # shared operator and right-hand sides: once per step
-            operator.set_base() if operator is not None else solver.assemble_base()
+        step = self._precomputed_step(scheme)
+        if step is not None:  # right-hand sides as matrix-vector products
+            for i in range(solved):
+                step.rhs(self.C_old[:, i], None if W_old is None else W_old[:, i],
+                         self.C_older[:, i], self._rhs[i])
+        elif self.split:  # shared operator and right-hand sides: once per step
+            solver.assemble_base()
             W = self.segregation_sum(C_iter)
             for i in range(solved):
                 self._load_species(i, W, W_old)
                 solver.assemble_vector(self._rhs[i])
-        for k in range(1, opts.max_iterations + 1):
+        last = opts.sweeps if opts.sweeps is not None else opts.max_iterations
+        for k in range(1, last + 1):
             W = self.segregation_sum(C_iter)
             for i in range(solved):
                 self.c.x.array[:] = C_iter[:, i]  # initial guess of the Krylov solve
-                if operator is not None:
-                    operator.set_species(W[:, i])
+                if step is not None:
+                    step.lhs.set_species(W[:, i])
                     self.linear_iterations += solver.solve(self.c, rhs=self._rhs[i],
                                                            reassemble_matrix=False)
                 elif self.split:
@@ -287,7 +297,7 @@ class SpeciesSystem:
                     self.linear_iterations += solver.solve(self.c)
                 C_new[:, i] = self.c.x.array
                 if opts.gauss_seidel:  # later species see the new c_i in their w_p
-                    W += np.outer(C_new[:, i] - C_iter[:, i], self.S[:, i])
+                    W[:, i + 1:] += np.outer(C_new[:, i] - C_iter[:, i], self.S[i + 1:, i])
             if solved < self.n:
                 C_new[:, -1] = 1.0 - C_new[:, :-1].sum(axis=1)
             local = np.max(np.abs(C_new[: self.n_owned] - C_iter[: self.n_owned]), initial=0.0)
@@ -299,7 +309,7 @@ class SpeciesSystem:
                 )
             w = opts.relaxation
             C_iter = C_new.copy() if w == 1.0 else w * C_new + (1.0 - w) * C_iter
-            if change < opts.tol:
+            if change < opts.tol or k == opts.sweeps:
                 break
         else:
             raise FemsegError(

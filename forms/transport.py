@@ -42,7 +42,10 @@ handled by the mesh-Peclet guard of the scenes, ``supg="full"`` and the bounds c
 
 Every species shares one compiled form: the species-dependent quantities (w_p, previous states,
 inflow and Dirichlet data, source) are :class:`dolfinx.fem.Function` objects whose values are
-copied in before each assembly.
+copied in before each assembly. The new-level operator is linear in w_p; when tau does not depend
+on the species (``supg="bulk"`` or ``"off"``) ``species_step_form(split=True)`` returns it as
+``a_base + a_seg`` (:func:`segregation_operator`), with ``a_base`` and ``L`` the same for every
+Picard iterate, so a solver assembles them once per step.
 """
 
 from __future__ import annotations

@@ -149,6 +149,11 @@ SCHEMA = Section(
                   "operator + segregation term) or whole form (all three agree)"),
         Field("picard_tol", float, default=1e-8, lo=0.0, lo_open=True),
         Field("picard_max", int, default=50, lo=1),
+        Field("picard_sweeps", int, default=0, lo=0,
+              doc="fixed Picard sweeps per step without a convergence test (1: linearly "
+                  "implicit, w_p from the extrapolated state); 0: iterate to picard_tol"),
+        Field("closure", str, default="all", choices=("all", "eliminate"),
+              doc="solve all n species, or n - 1 with c_n = 1 - sum (exact sum c)"),
         Field("quadrature_degree", int, default=2, lo=1, hi=8),
     ),
     Section(
@@ -376,6 +381,7 @@ class TumblerProblem:
             here because mesh and kinematics are fixed), ``"split"`` or ``"whole"`` (see
             :class:`~femseg.species.SpeciesSystem`).
         picard: Picard options.
+        closure: ``"all"`` or ``"eliminate"`` (see :class:`~femseg.species.SpeciesSystem`).
         quadrature_degree: explicit quadrature degree.
         comm: communicator.
     """
@@ -383,7 +389,8 @@ class TumblerProblem:
     def __init__(self, model: TumblerModel, *, h_layer: float, h_bed: float, scheme: str = "cn",
                  dt: float = 1e-3, supg: str = "bulk", supg_tau: str = "transient",
                  assembly: str = "precomputed", picard: PicardOptions = PicardOptions(),
-                 quadrature_degree: int = 2, comm: MPI.Comm = MPI.COMM_WORLD) -> None:
+                 closure: str = "all", quadrature_degree: int = 2,
+                 comm: MPI.Comm = MPI.COMM_WORLD) -> None:
         kin = model.kinematics
         require_choice("numerics.assembly", assembly, ASSEMBLY_MODES)
         if h_layer > kin.eps:
@@ -413,7 +420,7 @@ class TumblerProblem:
         self.system = SpeciesSystem(
             self.V, terms, segregation=model.segregation, scheme=scheme,
             dt=fem.Constant(msh, dt), picard=picard, quadrature_degree=quadrature_degree,
-            prefix="tumbler", split=assembly != "whole" and supg != "full",
+            prefix="tumbler", closure=closure, split=assembly != "whole" and supg != "full",
             precompute_segregation=assembly == "precomputed" and supg != "full",
         )
         self.integrals = SpeciesIntegrals(self.system, facets={})
@@ -522,7 +529,8 @@ def run(config: Mapping[str, Any], out: OutputDir, *, comm: MPI.Comm, quiet: boo
     problem = TumblerProblem(
         model, h_layer=nm.h_layer, h_bed=nm.h_bed, scheme=nm.scheme, dt=nm.dt, supg=nm.supg,
         supg_tau=nm.supg_tau, assembly=nm.assembly,
-        picard=PicardOptions(tol=nm.picard_tol, max_iterations=nm.picard_max),
+        picard=PicardOptions(tol=nm.picard_tol, max_iterations=nm.picard_max,
+                             sweeps=nm.picard_sweeps or None), closure=nm.closure,
         quadrature_degree=nm.quadrature_degree, comm=comm,
     )
     system = problem.system

@@ -14,6 +14,9 @@ Usage (serial or ``mpirun -n 2``)::
 A step ``tolX`` (e.g. ``0.01:0.02:tol1e-3``) runs the adaptive controller (step doubling, RMS
 error estimate) to tolerance X from dt = 0.01 instead of a fixed step.
 
+``--smearing H_LAYER:H_BED:DT[:SCHEME] ...`` measures only the one-rotation smearing of a steady
+banded pattern (:func:`femseg.scenes.tumbler.rotation_smearing`).
+
 Samples of every run are saved to ``--save/<case>_<setting>.npz``; a setting whose file exists
 is not rerun (so the reference is computed once). Results: benchmarks/results/tumbler.md.
 """
@@ -49,7 +52,8 @@ def cloud() -> np.ndarray:
 
 
 def run_setting(case: str, setting: str, *, rotations: float, scheme: str, picard_tol: float,
-                supg_tau: str, sweeps: int | None, closure: str = "all"):
+                supg_tau: str, sweeps: int | None, closure: str = "all",
+                assembly: str = "precomputed"):
     h_layer, h_bed, step = setting.split(":")
     h_layer, h_bed = float(h_layer), float(h_bed)
     adaptive = step.startswith("tol")  # "tol1e-3": adaptive CN to RMS tolerance 1e-3
@@ -62,7 +66,7 @@ def run_setting(case: str, setting: str, *, rotations: float, scheme: str, picar
     problem = tumbler.TumblerProblem(model, h_layer=h_layer, h_bed=h_bed, scheme=scheme, dt=dt,
                                      supg_tau=supg_tau,
                                      picard=PicardOptions(tol=picard_tol, sweeps=sweeps),
-                                     closure=closure)
+                                     closure=closure, assembly=assembly)
     system = problem.system
     system.set_state(problem.well_mixed())
     mass0 = problem.integrals.mass(system.C)
@@ -86,10 +90,29 @@ def run_setting(case: str, setting: str, *, rotations: float, scheme: str, picar
     }
 
 
+def smearing_table(settings: list[str], *, supg_tau: str) -> None:
+    """Print the one-rotation smearing of the steady banded pattern for each setting."""
+    rows = []
+    for setting in settings:
+        h_layer, h_bed, dt, *scheme = setting.split(":")
+        start = time.perf_counter()
+        value = tumbler.rotation_smearing(h_layer=float(h_layer), h_bed=float(h_bed),
+                                          dt=float(dt), scheme=scheme[0] if scheme else "cn",
+                                          supg_tau=supg_tau)
+        rows.append((setting, value, time.perf_counter() - start))
+    if MPI.COMM_WORLD.rank == 0:
+        print(f"rotation smearing, SUPG tau {supg_tau}, {MPI.COMM_WORLD.size} rank(s)")
+        print("| h_layer:h_bed:dt[:scheme] | smearing | wall s |\n|---|---|---|")
+        for setting, value, wall in rows:
+            print(f"| {setting} | {value:.4f} | {wall:.1f} |")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--case", choices=sorted(CASES), default="bidisperse")
-    parser.add_argument("--reference", required=True, help="h_layer:h_bed:dt of the reference")
+    parser.add_argument("--reference", help="h_layer:h_bed:dt of the reference")
+    parser.add_argument("--smearing", nargs="+", metavar="H_LAYER:H_BED:DT[:SCHEME]",
+                        help="only measure the rotation smearing (tumbler.rotation_smearing)")
     parser.add_argument("--settings", nargs="+", default=[])
     parser.add_argument("--rotations", type=float, default=1.0)
     parser.add_argument("--scheme", default="cn")
@@ -98,9 +121,16 @@ def main() -> None:
     parser.add_argument("--picard-sweeps", type=int, default=0,
                         help="fixed Picard sweeps per step (0: iterate to --picard-tol)")
     parser.add_argument("--closure", choices=("all", "eliminate"), default="all")
+    parser.add_argument("--assembly", choices=tumbler.ASSEMBLY_MODES, default="precomputed",
+                        help="how species matrices are formed (the results agree; speed differs)")
     parser.add_argument("--save", default="/tmp/tumbler_bench")
     args = parser.parse_args()
     comm = MPI.COMM_WORLD
+    if args.smearing:
+        smearing_table(args.smearing, supg_tau=args.supg_tau)
+        return
+    if not args.reference:
+        parser.error("--reference is required (or --smearing)")
     save = Path(args.save)
     rows = []
     for k, setting in enumerate([args.reference, *args.settings]):
@@ -111,6 +141,8 @@ def main() -> None:
             key += f"_sweeps{sweeps}"
         if args.closure != "all" and not is_reference:
             key += f"_{args.closure}"
+        if args.assembly != "precomputed" and not is_reference:
+            key += f"_{args.assembly}"
         name = f"{key}_{setting.replace(':', '_')}"
         path = save / f"{name}_np{comm.size}.npz"
         if is_reference and not path.is_file():  # a reference from any rank count
@@ -123,7 +155,8 @@ def main() -> None:
             result = run_setting(args.case, setting, rotations=args.rotations,
                                  scheme=args.scheme, picard_tol=args.picard_tol,
                                  supg_tau=args.supg_tau, sweeps=sweeps,
-                                 closure="all" if is_reference else args.closure)
+                                 closure="all" if is_reference else args.closure,
+                                 assembly="precomputed" if is_reference else args.assembly)
             if comm.rank == 0:
                 save.mkdir(parents=True, exist_ok=True)
                 np.savez(path, **result)
@@ -133,7 +166,8 @@ def main() -> None:
         return
     print(f"case {args.case}, {args.rotations:g} rotation(s), scheme {args.scheme}, "
           f"SUPG tau {args.supg_tau}, Picard tol {args.picard_tol:g}, "
-          f"sweeps {args.picard_sweeps or 'to tol'}, closure {args.closure}, {comm.size} rank(s); "
+          f"sweeps {args.picard_sweeps or 'to tol'}, closure {args.closure}, "
+          f"assembly {args.assembly}, {comm.size} rank(s); "
           f"reference {args.reference}")
     print("| h_layer:h_bed:dt | dofs/species | steps | Picard/step | wall s | RMS err <a~> | "
           "max err line | mass err | sum drift |")

@@ -13,9 +13,22 @@ $PY benchmarks/bench_heap.py                  | tee benchmarks/out/heap_np1.txt
 $MPI $PY benchmarks/bench_heap.py --parts 2d200 | tee benchmarks/out/heap_2d200_np2.txt
 $PY benchmarks/bench_hopper.py                | tee benchmarks/out/hopper_np1.txt
 $MPI $PY benchmarks/bench_hopper.py           | tee benchmarks/out/hopper_np2.txt
-$PY benchmarks/bench_tumbler.py --case bidisperse --reference 0.01:0.02:0.005 \
-    --settings 0.04:0.08:0.02 0.02:0.04:0.02 0.02:0.04:0.01 0.01:0.02:0.01 0.01:0.01:0.005 \
-    --save benchmarks/out/tumbler | tee benchmarks/out/tumbler_bidisperse.txt
-$MPI $PY benchmarks/bench_tumbler.py --case poly20 --reference 0.02:0.04:0.01 \
-    --settings 0.04:0.08:0.02 0.04:0.08:0.04 0.02:0.04:0.02 \
-    --save benchmarks/out/tumbler | tee benchmarks/out/tumbler_poly20.txt
+T="benchmarks/bench_tumbler.py --reference 0.005:0.01:0.0025 --save benchmarks/out/tumbler"
+$MPI $PY $T --case poly20 --picard-sweeps 1 --settings 0.0075:0.0125:0.0075 0.01:0.01:0.001 \
+    0.01:0.01:0.005 0.0075:0.015:0.0075 0.01:0.0125:0.0075 0.0075:0.02:0.0075 0.0075:0.02:0.005 \
+    0.01:0.02:0.01 0.02:0.04:0.02 | tee benchmarks/out/tumbler_poly20_np2.txt
+$PY $T --case poly20 --picard-sweeps 1 --settings 0.0075:0.0125:0.0075 0.01:0.02:0.01 \
+    | tee benchmarks/out/tumbler_poly20_np1.txt
+$MPI $PY $T --case poly20 --settings 0.0075:0.0125:0.0075 0.01:0.02:0.01 \
+    | tee benchmarks/out/tumbler_poly20_iterated_np2.txt
+for assembly in whole split; do
+    $MPI $PY $T --case poly20 --picard-sweeps 1 --settings 0.01:0.02:0.01 --assembly $assembly \
+        | tee benchmarks/out/tumbler_poly20_$assembly.txt
+done
+$PY $T --case bidisperse --settings 0.04:0.08:0.04 0.02:0.04:0.02 0.01:0.02:0.02 0.01:0.02:0.01 \
+    0.01:0.01:0.005 0.0075:0.0125:0.0075 0.01:0.01:0.001 | tee benchmarks/out/tumbler_bidisperse.txt
+$PY $T --case bidisperse --picard-sweeps 1 --settings 0.01:0.02:0.01 0.0075:0.0125:0.0075 \
+    0.0075:0.0125:0.005 0.0075:0.0125:tol3e-4 0.01:0.01:0.001 | tee benchmarks/out/tumbler_bidisperse_s1.txt
+$MPI $PY benchmarks/bench_tumbler.py --smearing 0.05:0.1:0.1 0.05:0.1:0.05 0.05:0.1:0.1:euler \
+    0.025:0.05:0.05 0.025:0.05:0.05:bdf2 0.0125:0.025:0.025 0.0075:0.0125:0.0075 \
+    | tee benchmarks/out/tumbler_smearing.txt

@@ -120,34 +120,38 @@ def test_precomputed_split_and_whole_assembly_agree(supg_tau):
     assert worst < 1e-9
 
 
-def _smearing(h_layer, h_bed, dt, scheme="cn"):
-    """Relative L2 change of a banded pattern c(psi) over one rotation (S = 0, D = 0).
+def test_one_picard_sweep_is_second_order_and_conservative():
+    """Linearly implicit CN (one sweep, w_p from the extrapolated state) vs iterated Picard.
 
-    Any function of the stream function is a steady solution of the exact kinematics (the
-    streamlines are closed, with periods of 1.9-3.5 t~ that differ from 2 pi, so a general pattern
-    does not return after a rotation). Its change over a rotation is pure numerical smearing
-    across streamlines: the mixing a user could otherwise mistake for physics.
+    Per-species volume stays exact (each solve is conservative); the difference from the
+    converged run and the sum-c drift are O(dt^2): halving dt divides both by > 3.
     """
-    model = _model(mixture=BIDISPERSE, segregation={"enabled": False}, diffusion={"D": 0.0})
-    problem = _problem(model, h_layer=h_layer, h_bed=h_bed, scheme=scheme, dt=dt)
-    system = problem.system
-    band = fem.Function(problem.V)
-    band.interpolate(fem.Expression(0.5 + 0.4 * ufl.tanh((problem.psi + 0.3) / 0.08),
-                                    problem.V.element.interpolation_points))
-    C0 = np.column_stack([band.x.array, 1.0 - band.x.array])
-    system.set_state(C0)
-    TimeStepper(system, StepControl(scheme=scheme, dt=dt)).run(2 * math.pi)
-    diff = fem.Function(problem.V)
-    diff.x.array[:] = system.C_old[:, 0] - C0[:, 0]
-    comm = problem.comm
-    num = comm.allreduce(fem.assemble_scalar(fem.form(diff**2 * ufl.dx)), op=MPI.SUM)
-    den = comm.allreduce(fem.assemble_scalar(fem.form((band - 0.5) ** 2 * ufl.dx)), op=MPI.SUM)
-    return math.sqrt(num / den)
+    model = _model(mixture={"distribution": "uniform", "d_alpha": 0.25})
+    results = {}
+    for dt in (0.04, 0.02):
+        for sweeps in (None, 1):
+            problem = tumbler.TumblerProblem(model, **COARSE, dt=dt, supg_tau="steady",
+                                             picard=PicardOptions(tol=1e-11, sweeps=sweeps))
+            system = problem.system
+            system.set_state(problem.well_mixed())
+            mass0 = problem.integrals.mass(system.C)
+            TimeStepper(system, StepControl(scheme="cn", dt=dt)).run(0.8)
+            mass = problem.integrals.mass(system.C_old)
+            assert np.abs(mass - mass0).max() / mass0.min() < 1e-10
+            results[dt, sweeps] = (system.C_old[: system.n_owned].copy(),
+                                   system.sum_drift(system.C_old))
+    comm = MPI.COMM_WORLD
+    gap = {dt: comm.allreduce(np.abs(results[dt, 1][0] - results[dt, None][0]).max(),
+                              op=MPI.MAX) for dt in (0.04, 0.02)}
+    drift = {dt: results[dt, 1][1] for dt in (0.04, 0.02)}
+    assert gap[0.04] > 3.0 * gap[0.02] and gap[0.02] < 1e-3
+    assert drift[0.04] > 3.0 * drift[0.02] and drift[0.02] < 1e-3
+    assert results[0.02, None][1] < 1e-9  # iterated: sum c = 1 to the Picard tolerance
 
 
 def test_rotation_smearing_decreases_with_mesh_size():
-    coarse = _smearing(0.05, 0.1, 0.1)
-    fine = _smearing(0.025, 0.05, 0.05)
+    coarse = tumbler.rotation_smearing(h_layer=0.05, h_bed=0.1, dt=0.1)
+    fine = tumbler.rotation_smearing(h_layer=0.025, h_bed=0.05, dt=0.05)
     # measured 0.212 -> 0.042 (rate ~2.3; the step hardly matters for this steady pattern);
     # the default settings (h = 0.01, dt = 0.001): see benchmarks/results/tumbler.md
     assert fine < 0.3 * coarse
@@ -177,7 +181,7 @@ def test_density_mixture_heavy_particles_sink():
 
 
 def _scene_config(**run):
-    return {"mixture": BIDISPERSE, "numerics": {**COARSE, "dt": 0.1},
+    return {"mixture": BIDISPERSE, "numerics": {**COARSE, "dt": 0.1, "picard_sweeps": 0},
             "run": {"rotations": [0.0, 0.25], "until_steady": False, "checkpoint_every": 5,
                     "line_points": 21, **run},
             "outputs": {"fields": False, "figures": False},

@@ -24,6 +24,15 @@ conservative Galerkin form with SUPG along the bulk velocity only (``supg = "bul
 sum_i c_i = 1 up to the Picard tolerance), Crank–Nicolson (the seed's scheme) or backward
 Euler/BDF2, fixed or adaptive steps (:mod:`femseg.timestepping`).
 
+Species matrices are formed from precomputed maps of the segregation sums
+(:mod:`femseg.segregation_operator`; ``numerics.assembly``), which the fixed mesh and kinematics
+allow. Defaults (h_layer = 0.0075, h_bed = 0.0125, dt = 0.0075, the step-independent SUPG tau,
+one linearly implicit Picard sweep per step) come from the error-vs-time study of BENCHMARKS.md:
+for the seed's 20-species case they are more accurate after one rotation than the seed's
+settings (h = 0.01, dt = 0.001): RMS error of <a~> 3.75e-4 vs 4.69e-4 against a 0.005:0.01:0.0025
+reference, in 80 s instead of 547 s on 2 ranks. One sweep leaves sum_i c_i = 1 to O(dt^2)
+(1e-4 after a rotation at the defaults); ``picard_sweeps = 0`` iterates to ``picard_tol``.
+
 Velocity from a stream function. The analytic (F.5) interpolated into a DG space is not
 divergence-free, and with the conservative form sum_i c_i then drifts by O(1) within a fraction
 of a rotation (measured: 1.5 after t~ = 0.2 on h = 0.05). femseg therefore uses
@@ -91,6 +100,7 @@ __all__ = [
     "layer_bottom_on_line",
     "radial_line",
     "rmsd",
+    "rotation_smearing",
     "run",
     "steady_change",
     "stream_function",
@@ -130,10 +140,10 @@ SCHEMA = Section(
     ),
     Section(
         "numerics",
-        Field("h_layer", float, default=0.01, lo=0.001, hi=0.2, doc="cell size in the layer"),
-        Field("h_bed", float, default=0.01, lo=0.001, hi=0.5, doc="cell size in the bed"),
+        Field("h_layer", float, default=0.0075, lo=0.001, hi=0.2, doc="cell size in the layer"),
+        Field("h_bed", float, default=0.0125, lo=0.001, hi=0.5, doc="cell size in the bed"),
         Field("scheme", str, default="cn", choices=("cn", "euler", "bdf2")),
-        Field("dt", float, default=0.001, lo=0.0, hi=1.0, lo_open=True,
+        Field("dt", float, default=0.0075, lo=0.0, hi=1.0, lo_open=True,
               doc="step in t~ = omega t (initial step if adaptive)"),
         Field("adaptive", bool, default=False, doc="step doubling to meet tol"),
         Field("tol", float, default=1e-3, lo=0.0, lo_open=True,
@@ -141,7 +151,7 @@ SCHEMA = Section(
         Field("error_norm", str, default="rms", choices=("rms", "max"),
               doc="norm of the adaptive error estimate over dofs and species"),
         Field("supg", str, default="bulk", choices=("bulk", "full", "off")),
-        Field("supg_tau", str, default="transient", choices=("transient", "steady"),
+        Field("supg_tau", str, default="steady", choices=("steady", "transient"),
               doc="steady: tau without its 2/dt term, so the spatial scheme does not change "
                   "with dt (lets the adaptive step grow)"),
         Field("assembly", str, default="precomputed", choices=ASSEMBLY_MODES,
@@ -149,7 +159,7 @@ SCHEMA = Section(
                   "operator + segregation term) or whole form (all three agree)"),
         Field("picard_tol", float, default=1e-8, lo=0.0, lo_open=True),
         Field("picard_max", int, default=50, lo=1),
-        Field("picard_sweeps", int, default=0, lo=0,
+        Field("picard_sweeps", int, default=1, lo=0,
               doc="fixed Picard sweeps per step without a convergence test (1: linearly "
                   "implicit, w_p from the extrapolated state); 0: iterate to picard_tol"),
         Field("closure", str, default="all", choices=("all", "eliminate"),
@@ -387,7 +397,7 @@ class TumblerProblem:
     """
 
     def __init__(self, model: TumblerModel, *, h_layer: float, h_bed: float, scheme: str = "cn",
-                 dt: float = 1e-3, supg: str = "bulk", supg_tau: str = "transient",
+                 dt: float = 1e-3, supg: str = "bulk", supg_tau: str = "steady",
                  assembly: str = "precomputed", picard: PicardOptions = PicardOptions(),
                  closure: str = "all", quadrature_degree: int = 2,
                  comm: MPI.Comm = MPI.COMM_WORLD) -> None:
@@ -461,6 +471,36 @@ class TumblerProblem:
             c.x.array[:] = C[:, i]
             columns.append(evaluate_at_points(c, points, tree=self._tree))
         return r, np.column_stack(columns)
+
+
+def rotation_smearing(*, h_layer: float, h_bed: float, dt: float, scheme: str = "cn",
+                      supg_tau: str = "steady", comm: MPI.Comm = MPI.COMM_WORLD) -> float:
+    """Numerical smearing of one rotation: relative L2 change of a steady banded pattern.
+
+    With segregation and diffusion off, any function of the stream function is an exact steady
+    solution (the streamlines are closed, with periods of 1.9-3.5 t~ that differ from 2 pi, so a
+    general pattern does not return after a rotation). The relative L2 change of
+    c = 0.5 + 0.4 tanh((psi + 0.3)/0.08) over t~ = 2 pi is therefore pure cross-streamline
+    smearing: the mixing a user could otherwise mistake for physics.
+    """
+    model = build_model(validate({"mixture": {"distribution": "discrete", "values": [0.5, 1.0]},
+                                  "segregation": {"enabled": False}, "diffusion": {"D": 0.0}},
+                                 SCHEMA))
+    problem = TumblerProblem(model, h_layer=h_layer, h_bed=h_bed, scheme=scheme, dt=dt,
+                             supg_tau=supg_tau, picard=PicardOptions(tol=1e-9), comm=comm)
+    system = problem.system
+    band = fem.Function(problem.V)
+    band.interpolate(fem.Expression(0.5 + 0.4 * ufl.tanh((problem.psi + 0.3) / 0.08),
+                                    problem.V.element.interpolation_points))
+    C0 = np.column_stack([band.x.array, 1.0 - band.x.array])
+    system.set_state(C0)
+    TimeStepper(system, StepControl(scheme=scheme, dt=dt)).run(TWO_PI)
+    diff = fem.Function(problem.V)
+    diff.x.array[:] = system.C_old[:, 0] - C0[:, 0]
+    num = problem.comm.allreduce(fem.assemble_scalar(fem.form(diff**2 * ufl.dx)), op=MPI.SUM)
+    den = problem.comm.allreduce(fem.assemble_scalar(fem.form((band - 0.5) ** 2 * ufl.dx)),
+                                 op=MPI.SUM)
+    return math.sqrt(num / den)
 
 
 # -- the scene --------------------------------------------------------------------------------

@@ -79,6 +79,7 @@ def species_step(n: int, repeats: int) -> dict[str, float]:
         t1 = time.perf_counter()
         solver.assemble_vector()
         t2 = time.perf_counter()
+        c.x.petsc_vec.set(0.0)  # a solve from scratch (LinearSolver starts from ``out``)
         solver.ksp.solve(solver.b, c.x.petsc_vec)
         c.x.scatter_forward()
         t3 = time.perf_counter()
@@ -104,7 +105,7 @@ def logistic_column(n_cells: int, peclet: float = 10.0, cbar: float = 0.5) -> tu
     dt = fem.Constant(msh, 0.05)
     system = SpeciesSystem(
         V, terms, segregation=np.array([[0.0, -1.0], [1.0, 0.0]]), scheme="euler", dt=dt,
-        picard=PicardOptions(tol=1e-11, max_iterations=200), prefix="bench_logistic",
+        picard=PicardOptions(tol=1e-10, max_iterations=200), prefix="bench_logistic",
         petsc_options={"ksp_type": "gmres", "pc_type": "bjacobi", "sub_pc_type": "lu",
                        "ksp_rtol": 1e-14, "ksp_atol": 1e-16},
     )

@@ -17,6 +17,7 @@ from __future__ import annotations
 import dolfinx_solver  # noqa: F401  (must precede dolfinx / petsc4py)
 
 import itertools
+import weakref
 
 import ufl
 from dolfinx import fem
@@ -95,11 +96,17 @@ class LinearSolver:
         for key in merged:
             del options[self.prefix + key]
         krylov = self.ksp.getType() != PETSc.KSP.Type.PREONLY
-        # Krylov solves start from ``out`` (the caller's best guess: the previous iterate).
-        self.ksp.setInitialGuessNonzero(krylov)
+        # 2-D/3-D Krylov solves start from ``out`` (the caller's best guess: the previous
+        # iterate); 1-D systems are solved exactly (LU, or GMRES on block LU), from zero.
+        self.ksp.setInitialGuessNonzero(krylov and kind == "iterative")
         if precondition_with_base and self.A_base is not None and krylov:
             self.ksp.setOperators(self.A, self.A_base)
         self.iterations = 0
+        # Destroy the PETSc objects explicitly when the solver is dropped: left to petsc4py's
+        # garbage handling, a parallel KSP keeps its preconditioner's sub-communicators, and a
+        # process creating many solvers runs out of MPI communicators (2048 in MPICH).
+        self._finalizer = weakref.finalize(self, destroy_petsc_objects, self.ksp, self.A, self.b,
+                                           self.A_base)
 
     def assemble_matrix(self) -> None:
         """Re-assemble the operator (call when coefficients in ``a`` changed)."""
@@ -162,9 +169,15 @@ class LinearSolver:
         return self.iterations
 
     def destroy(self) -> None:
-        """Free the PETSc objects."""
-        self.ksp.destroy()
-        self.A.destroy()
-        self.b.destroy()
-        if self.A_base is not None:
-            self.A_base.destroy()
+        """Free the PETSc objects (also done automatically when the solver is dropped)."""
+        self._finalizer()
+
+
+def destroy_petsc_objects(*objects) -> None:
+    """Destroy PETSc objects; a list argument is emptied, ``None`` entries are skipped."""
+    for obj in objects:
+        if isinstance(obj, list):
+            while obj:
+                obj.pop().destroy()
+        elif obj is not None:
+            obj.destroy()

@@ -23,6 +23,8 @@ from __future__ import annotations
 
 import dolfinx_solver  # noqa: F401  (must precede dolfinx / petsc4py)
 
+import weakref
+
 import numpy as np
 import scipy.sparse as sp
 import ufl
@@ -30,6 +32,8 @@ from dolfinx import fem
 from dolfinx.fem import petsc as fem_petsc
 from petsc4py import PETSc
 from ufl.algorithms import expand_derivatives
+
+from femseg.linear import destroy_petsc_objects
 from ufl.algorithms.analysis import extract_constants
 
 __all__ = ["PrecomputedStep", "SegregationOperator", "distance2_colouring"]
@@ -118,6 +122,7 @@ class SegregationOperator:
         self.P = _coo_matrix(csr, comm, rows, cols)
         self.T = self._tensor(V)
         self._values = np.empty(cols.size)
+        self._finalizer = weakref.finalize(self, destroy_petsc_objects, self.A, self.P)
 
     def _tensor(self, V: fem.FunctionSpace) -> sp.csr_matrix:
         tdim = V.mesh.topology.dim
@@ -164,9 +169,8 @@ class SegregationOperator:
         self.A.setValuesCOO(self._values, addv=PETSc.InsertMode.INSERT_VALUES)
 
     def destroy(self) -> None:
-        """Free the PETSc matrices."""
-        self.A.destroy()
-        self.P.destroy()
+        """Free the PETSc matrices (also done automatically when the operator is dropped)."""
+        self._finalizer()
 
 
 class PrecomputedStep:
@@ -210,6 +214,8 @@ class PrecomputedStep:
         self._rhs_matrix: PETSc.Mat | None = None
         self._older_matrix: PETSc.Mat | None = None
         self._base_dt: float | None = None
+        self._matrices: list[PETSc.Mat] = []  # destroyed with this object
+        weakref.finalize(self, _destroy_all, self._matrices)
 
     def prepare(self) -> bool:
         """Build the maps (first call, or dt changed with a dt-dependent tau) and, if dt changed,
@@ -226,8 +232,10 @@ class PrecomputedStep:
             else:
                 self._rhs = fem.form(b_base)
                 self._rhs_matrix = fem_petsc.create_matrix(self._rhs)
+                self._matrices.append(self._rhs_matrix)
             if self._older is not None:
                 self._older_matrix = fem_petsc.create_matrix(self._older)
+                self._matrices.append(self._older_matrix)
             self._built, self._base_dt, rebuilt = dt, None, True
         if dt != self._base_dt:
             self.lhs.set_base()
@@ -260,10 +268,13 @@ class PrecomputedStep:
         for obj in (self.lhs, self._rhs if isinstance(self._rhs, SegregationOperator) else None):
             if obj is not None:
                 obj.destroy()
-        for mat in (self._rhs_matrix, self._older_matrix):
-            if mat is not None:
-                mat.destroy()
+        _destroy_all(self._matrices)
         self.lhs = self._rhs = self._rhs_matrix = self._older_matrix = None
+
+
+def _destroy_all(matrices: list[PETSc.Mat]) -> None:
+    while matrices:
+        matrices.pop().destroy()
 
 
 def _assemble(A: PETSc.Mat, form: fem.Form) -> None:

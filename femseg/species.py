@@ -11,8 +11,8 @@ which treats species symmetrically and makes the drift an independent check of t
 ``closure="eliminate"`` solves n - 1 species and sets c_n = 1 - sum of the others (eq. 2.16), which
 puts the whole discretisation error of sum c into the last species. BENCHMARKS.md compares both.
 
-Split assembly (default whenever tau is species-independent, ``supg`` ``"bulk"``/``"off"``, and
-there are no Dirichlet conditions): the step operator is ``A_base + theta A_seg[w_p,i]``
+Split assembly (``split=True``; needs a species-independent tau, ``supg`` ``"bulk"``/``"off"``,
+and no Dirichlet conditions): the step operator is ``A_base + theta A_seg[w_p,i]``
 (:func:`~femseg.forms.transport.species_step_form` with ``split=True``). ``A_base`` (mass, bulk
 advection, diffusion, SUPG, ALE, boundaries) is assembled once per step for all species, each
 species' right-hand side once per step (it depends only on earlier levels), and a Picard
@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import dolfinx_solver  # noqa: F401  (must precede dolfinx)
 
+import weakref
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -37,7 +38,7 @@ from mpi4py import MPI
 
 from femseg.errors import FemsegError, require_choice, require_int, require_positive, require_range
 from femseg.forms.transport import SCHEMES, SpeciesData, TransportTerms, species_step_form
-from femseg.linear import LinearSolver
+from femseg.linear import LinearSolver, destroy_petsc_objects
 from femseg.segregation_operator import PrecomputedStep
 
 
@@ -90,7 +91,10 @@ class SpeciesSystem:
         petsc_options: merged into the default KSP options.
         quadrature_degree: explicit quadrature degree for every integral.
         closure: ``"all"`` (solve n species) or ``"eliminate"`` (solve n - 1, c_n = 1 - sum).
-        split: split assembly (see the module docstring); default: whenever it applies.
+        split: split assembly (see the module docstring). It pays where assembly dominates (the
+            tumbler: 3.0x with the precomputed maps); on 1-D columns and with direct solvers the
+            extra matrix copy made marches and the 2-D chute slower (3-species march 0.38 s vs
+            0.20 s in bench_species_closure), so the default is off.
         precondition_with_base: build the iterative preconditioner once per step from the shared
             operator (split assembly, Krylov solvers only).
         precompute_segregation: form both sides of every species step from precomputed linear
@@ -119,8 +123,8 @@ class SpeciesSystem:
         quadrature_degree: int = 4,
         closure: str = "all",
         prefix: str = "species",
-        split: bool | None = None,
-        precondition_with_base: bool = True,
+        split: bool = False,
+        precondition_with_base: bool = False,
         precompute_segregation: bool = False,
     ) -> None:
         self.closure = require_choice("numerics.closure", closure, ("all", "eliminate"))
@@ -177,11 +181,10 @@ class SpeciesSystem:
             self._c_dirichlet = fem.Function(V, name="c_D")
             self.bcs = [fem.dirichletbc(self._c_dirichlet, np.asarray(dirichlet_dofs, np.int32))]
             self.dirichlet = zeros.copy()
-        splittable = terms.supg != "full" and dirichlet_dofs is None
-        if split and not splittable:
+        if split and (terms.supg == "full" or dirichlet_dofs is not None):
             raise FemsegError("numerics.split", "split assembly needs supg 'bulk' or 'off' and no "
                               "Dirichlet conditions", "split = false")
-        self.split = splittable if split is None else bool(split)
+        self.split = bool(split)
         if precompute_segregation and (not self.split or with_inflow or source_space):
             raise FemsegError("numerics.precompute_segregation",
                               "needs split assembly and no inflow or source data",
@@ -190,7 +193,8 @@ class SpeciesSystem:
         self._precomputed: dict[str, PrecomputedStep] = {}
         self._forms: dict[str, tuple] = {}
         self._precondition_with_base = precondition_with_base
-        self._rhs: list = []
+        self._rhs: list = []  # per-species right-hand sides (split assembly)
+        weakref.finalize(self, destroy_petsc_objects, self._rhs)
         self._solvers: dict[str, LinearSolver] = {}
         self.iterations: list[int] = []
         self.linear_iterations = 0
@@ -210,7 +214,7 @@ class SpeciesSystem:
             )
             self._forms[scheme] = forms
             if self.split and not self._rhs:
-                self._rhs = [self._solvers[scheme].b.duplicate() for _ in range(self.n)]
+                self._rhs.extend(self._solvers[scheme].b.duplicate() for _ in range(self.n))
         return self._solvers[scheme]
 
     def _precomputed_step(self, scheme: str) -> PrecomputedStep | None:

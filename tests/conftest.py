@@ -9,6 +9,7 @@ from pathlib import Path
 
 import pytest
 from mpi4py import MPI
+from petsc4py import PETSc
 
 
 def pytest_collection_modifyitems(config, items):
@@ -24,9 +25,15 @@ def pytest_collection_modifyitems(config, items):
 
 @pytest.fixture(autouse=True)
 def _collect_and_sync():
-    """Free DOLFINx/PETSc objects and synchronise ranks after every test."""
+    """Free DOLFINx/PETSc objects and synchronise ranks after every test.
+
+    petsc4py defers the destruction of parallel objects found by the garbage collector;
+    ``garbage_cleanup`` destroys them collectively, so a long parallel session does not run out of
+    MPI communicators (each leaked object holds some).
+    """
     yield
     gc.collect()
+    PETSc.garbage_cleanup(MPI.COMM_WORLD)
     MPI.COMM_WORLD.barrier()
 
 

@@ -158,6 +158,15 @@ def test_rotation_smearing_decreases_with_mesh_size():
     assert fine < 0.06
 
 
+def test_rotation_smearing_at_the_default_settings():
+    """The scene defaults smear a steady pattern by 0.20 % per rotation (BENCHMARKS.md)."""
+    numerics = validate({}, tumbler.SCHEMA).numerics
+    smearing = tumbler.rotation_smearing(h_layer=numerics.h_layer, h_bed=numerics.h_bed,
+                                         dt=numerics.dt, scheme=numerics.scheme,
+                                         supg_tau=numerics.supg_tau)
+    assert smearing < 0.003
+
+
 @pytest.mark.parametrize(
     ("sections", "field"),
     [({"numerics": {"h_layer": 0.2, "h_bed": 0.3}}, "numerics.h_layer"),

@@ -432,6 +432,7 @@ class TumblerProblem:
             dt=fem.Constant(msh, dt), picard=picard, quadrature_degree=quadrature_degree,
             prefix="tumbler", closure=closure, split=assembly != "whole" and supg != "full",
             precompute_segregation=assembly == "precomputed" and supg != "full",
+            precondition_with_base=True,  # ILU of the shared operator, built once per dt
         )
         self.integrals = SpeciesIntegrals(self.system, facets={})
         self.mean = fem.Function(self.V, name="mean_a")

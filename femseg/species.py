@@ -209,7 +209,9 @@ class SpeciesSystem:
             a, L = forms[0], forms[-1]
             self._solvers[scheme] = LinearSolver(
                 a, L, bcs=self.bcs, petsc_options=self._petsc_options,
-                prefix=f"{self._prefix}_{scheme}", a_update=forms[1] if self.split else None,
+                prefix=f"{self._prefix}_{scheme}",
+                # precomputed maps bring their own matrices: no DOLFINx split operator needed
+                a_update=forms[1] if self.split and not self._precompute else None,
                 precondition_with_base=self._precondition_with_base,
             )
             self._forms[scheme] = forms

@@ -1,0 +1,183 @@
+"""The material region of a discharging half hopper: layer band over bulk (ch. 5, fig. 5.3).
+
+At a low point ``z_c`` of the V-shaped surface (:class:`femseg.kinematics.discharge.
+DischargeGeometry`), the material fills the left half hopper below the surface. It is meshed by
+gmsh (rank 0) as two regions that share the interface:
+
+* ``layer`` — the band between the surface and the parallel line ``delta`` (normal distance)
+  below it, from the wall to the symmetry line;
+* ``bulk`` — the rest, down to the outlet.
+
+Boundaries: ``free_surface``, ``vertical_wall`` and ``inclined_wall`` (the wall kink at
+``(0, H_c)`` is a mesh node whenever it lies on the material's boundary), ``outlet`` (``z = 0``,
+``(W - W_o)/2 <= x <= W/2``), ``symmetry`` (``x = W/2``); interface ``layer_bottom``. Sizes:
+``h_layer`` in the layer, growing linearly from the layer bottom to ``h_bulk`` over
+``grading * h_bulk``. Every boundary piece is a straight segment, so a mesh moved with sliding
+walls (:mod:`femseg.motion`) keeps the exact polygon. The same builder rebuilds the mesh when the
+discharge remeshes (``generation`` counts the rebuilds).
+
+Lengths in m (SI), like the discharge kinematics. A point of the layer (its bottom's wall end, or
+the surface's corner) closer than ``snap`` to the wall kink is placed on the kink (a step that
+ends when the moving point reaches the kink remeshes there).
+"""
+
+from __future__ import annotations
+
+import dolfinx_solver  # noqa: F401  (must precede dolfinx)
+
+import gmsh
+from mpi4py import MPI
+
+from femseg.domain import Domain, gmsh_domain
+from femseg.errors import require_positive, require_range
+from femseg.kinematics.discharge import DischargeGeometry
+
+__all__ = ["material_outline", "build_material_domain"]
+
+Point = tuple[float, float]
+
+
+def _close(a: Point, b: Point, tol: float) -> bool:
+    return abs(a[0] - b[0]) <= tol and abs(a[1] - b[1]) <= tol
+
+
+def material_outline(geometry: DischargeGeometry, z_c: float, *, snap: float | None = None
+                     ) -> dict[str, list[list[Point]]]:
+    """The straight pieces of the material's boundary and interface at low point ``z_c``.
+
+    Returns:
+        name -> list of polylines (each a list of points); names ``outlet``, ``symmetry_bulk``,
+        ``symmetry_layer``, ``layer_bottom``, ``free_surface``, ``wall_bulk`` and ``wall_layer``
+        (the wall from the outlet up to the layer bottom, and on up to the surface; each a
+        polyline through the kink where it passes it).
+
+    Raises:
+        FemsegError: ``z_c`` if the layer bottom is not above the outlet, or the surface above
+            the fill's initial position.
+    """
+    g = geometry
+    snap = 1e-7 * g.hopper.W if snap is None else snap
+    require_range("z_c", z_c, g.z_end, g.z_c0 + snap, lo_open=True, units="m")
+    W2, kink = g.half_width, g.kink
+    z_i = z_c - g.interface_drop
+    corner, p_i = g.corner(z_c), g.interface_wall_point(z_c)
+    if _close(corner, kink, snap):
+        corner = kink
+    if _close(p_i, kink, snap):
+        p_i = kink
+    wall: list[Point] = [(g.x1, 0.0)]
+    if corner[1] > kink[1] and corner != kink:
+        wall.append(kink)
+    wall.append(corner)
+    # split the wall polyline at the layer bottom's wall end
+    if p_i in wall:
+        k = wall.index(p_i)
+        lower, upper = wall[: k + 1], wall[k:]
+    else:
+        k = 1 if len(wall) == 3 and p_i[1] > kink[1] else 0
+        lower, upper = wall[: k + 1] + [p_i], [p_i] + wall[k + 1:]
+    return {
+        "outlet": [[(g.x1, 0.0), (W2, 0.0)]],
+        "symmetry_bulk": [[(W2, 0.0), (W2, z_i)]],
+        "layer_bottom": [[(W2, z_i), p_i]],
+        "symmetry_layer": [[(W2, z_i), (W2, z_c)]],
+        "free_surface": [[(W2, z_c), corner]],
+        "wall_bulk": [lower],
+        "wall_layer": [upper],
+    }
+
+
+def build_material_domain(geometry: DischargeGeometry, z_c: float, *, h_layer: float,
+                          h_bulk: float, grading: float = 3.0, snap: float | None = None,
+                          comm: MPI.Comm = MPI.COMM_WORLD, generation: int = 0) -> Domain:
+    """Mesh of the material region at low point ``z_c`` (see the module docstring).
+
+    Args:
+        geometry: the discharging hopper.
+        z_c: low point of the V (m), ``z_end < z_c <= z_c0``.
+        h_layer: cell size in the layer (m), at most ``delta/2``.
+        h_bulk: cell size in the bulk far from the layer (m), ``>= h_layer``.
+        grading: the size grows from ``h_layer`` to ``h_bulk`` over ``grading * h_bulk`` below
+            the layer bottom.
+        snap: distance below which a moving corner is merged with the wall kink (m).
+        comm: communicator the mesh is distributed over.
+        generation: 0 for the initial mesh, +1 for every remesh.
+
+    Returns:
+        The :class:`~femseg.domain.Domain` (``geometry`` = the :class:`DischargeGeometry`,
+        ``attrs`` = ``z_c``, ``h_layer``, ``h_bulk``, ``grading``).
+
+    Raises:
+        FemsegError: naming ``h_layer``, ``h_bulk``, ``grading`` or ``z_c`` when out of range.
+    """
+    g = geometry
+    require_range("h_layer", h_layer, 0.0, 0.5 * g.delta, lo_open=True, units="m")
+    require_range("h_bulk", h_bulk, h_layer, 0.5 * g.half_width, units="m")
+    require_positive("grading", grading)
+    outline = material_outline(g, z_c, snap=snap)
+
+    def build() -> None:
+        geo = gmsh.model.geo
+        points: dict[Point, int] = {}
+
+        def point(p: Point) -> int:
+            if p not in points:
+                points[p] = geo.addPoint(p[0], p[1], 0.0)
+            return points[p]
+
+        lines: dict[str, list[int]] = {}
+        for name, polylines in outline.items():
+            for poly in polylines:
+                for a, b in zip(poly[:-1], poly[1:], strict=True):
+                    lines.setdefault(name, []).append(geo.addLine(point(a), point(b)))
+        # loops: bulk = outlet, symmetry up, interface to the wall, wall down (reversed)
+        bulk_loop = geo.addCurveLoop(lines["outlet"] + lines["symmetry_bulk"]
+                                     + lines["layer_bottom"]
+                                     + [-c for c in reversed(lines["wall_bulk"])])
+        layer_loop = geo.addCurveLoop([-c for c in lines["layer_bottom"]]
+                                      + lines["symmetry_layer"] + lines["free_surface"]
+                                      + [-c for c in reversed(lines["wall_layer"])])
+        bulk = geo.addPlaneSurface([bulk_loop])
+        layer = geo.addPlaneSurface([layer_loop])
+        geo.synchronize()
+        walls: dict[str, list[int]] = {}
+        for name in ("wall_bulk", "wall_layer"):
+            for poly in outline[name]:
+                for (a, b), line in zip(zip(poly[:-1], poly[1:], strict=True), lines[name],
+                                        strict=True):
+                    kind = "vertical_wall" if max(abs(a[0]), abs(b[0])) <= 1e-12 else \
+                        "inclined_wall"
+                    walls.setdefault(kind, []).append(line)
+        groups = {"free_surface": lines["free_surface"], "outlet": lines["outlet"],
+                  "symmetry": lines["symmetry_bulk"] + lines["symmetry_layer"],
+                  "layer_bottom": lines["layer_bottom"], **walls}
+        gmsh.model.addPhysicalGroup(2, [layer], name="layer")
+        gmsh.model.addPhysicalGroup(2, [bulk], name="bulk")
+        for name, tags in groups.items():
+            gmsh.model.addPhysicalGroup(1, tags, name=name)
+        field = gmsh.model.mesh.field
+        dist = field.add("Distance")
+        field.setNumbers(dist, "CurvesList", lines["layer_bottom"])
+        field.setNumber(dist, "Sampling", 200)
+        ramp = field.add("Threshold")
+        field.setNumber(ramp, "InField", dist)
+        field.setNumber(ramp, "SizeMin", h_layer)
+        field.setNumber(ramp, "SizeMax", h_bulk)
+        field.setNumber(ramp, "DistMin", 0.0)
+        field.setNumber(ramp, "DistMax", grading * h_bulk)
+        fine = field.add("Constant")
+        field.setNumber(fine, "VIn", h_layer)
+        field.setNumber(fine, "VOut", 1e22)
+        field.setNumbers(fine, "SurfacesList", [layer])
+        field.setNumber(fine, "IncludeBoundary", 1)
+        both = field.add("Min")
+        field.setNumbers(both, "FieldsList", [ramp, fine])
+        field.setAsBackgroundMesh(both)
+        gmsh.model.mesh.generate(2)
+
+    options = {"Mesh.Algorithm": 6, "Mesh.MeshSizeMax": h_bulk, "Mesh.MeshSizeMin": 0.0}
+    return gmsh_domain(build, comm=comm, model_name="femseg_hopper_material", options=options,
+                       geometry=g, attrs={"z_c": float(z_c), "h_layer": float(h_layer),
+                                          "h_bulk": float(h_bulk), "grading": float(grading)},
+                       generation=generation)
+

@@ -33,7 +33,8 @@ from mpi4py import MPI
 from femseg.errors import FemsegError
 from femseg.output import atomic_write_bytes
 
-__all__ = ["DofKeys", "latest_checkpoint", "load_checkpoint", "save_checkpoint"]
+__all__ = ["DofKeys", "latest_checkpoint", "load_checkpoint", "read_checkpoint_meta",
+           "save_checkpoint"]
 
 _META = "__meta__"
 
@@ -137,6 +138,25 @@ def load_checkpoint(path: str | Path, keys: DofKeys) -> tuple[dict[str, np.ndarr
         raise FemsegError("resume", f"checkpoint {str(path)!r} was written on a different mesh",
                           "the mesh settings of the interrupted run")
     return {name: a[position] for name, a in stored.items()}, meta
+
+
+def read_checkpoint_meta(path: str | Path, *, comm: MPI.Comm) -> dict[str, Any]:
+    """The metadata of a checkpoint only (rank 0 reads, all ranks receive it).
+
+    A resume reads it first: it names the mesh generation the arrays live on, which must be
+    rebuilt before :func:`load_checkpoint` can match the dof keys.
+    """
+    meta, message = None, None
+    if comm.rank == 0:
+        try:
+            with np.load(Path(path), allow_pickle=False) as data:
+                meta = json.loads(str(data[_META]))
+        except (OSError, ValueError, KeyError) as err:
+            message = f"cannot read checkpoint {str(path)!r}: {err}"
+    meta, message = comm.bcast((meta, message), root=0)
+    if message is not None:
+        raise FemsegError("resume", message)
+    return meta
 
 
 def latest_checkpoint(directory: str | Path, *, comm: MPI.Comm) -> Path | None:

@@ -24,11 +24,20 @@ saved state with the shrunk step; a Picard failure inside a trial counts as a re
 accepted solution is the two-half-step one (no Richardson extrapolation, so bounds and the
 linear invariants mass and sum_i c_i are those of the underlying scheme).
 
+What is advanced is a :class:`femseg.problem.Problem` (a plain
+:class:`~femseg.species.SpeciesSystem` is wrapped in a :class:`~femseg.problem.FixedProblem`):
+before each solve the problem prepares the step (kinematics at the step's time, the mesh at its
+ALE configuration), after an accepted one it shifts its levels and geometry and may remesh
+(only at the end of a whole step, never between the two halves of a step-doubling pair); a
+rejected step restores the problem's snapshot, geometry included. After a remesh BDF2 restarts.
+
 Checkpoints (:mod:`femseg.checkpoint`) are written every ``every`` accepted steps and at the end:
-the levels ``C_old``/``C_older``, time, proposed step, counters, the next output index, the
-controller state, the scene's extra state and a hash of the configuration. ``resume=True``
-restarts from the newest checkpoint; the continued run performs exactly the operations of an
-uninterrupted one, so it reproduces it to round-off (tested to 1e-10).
+the problem's state (levels ``C_old``/``C_older``; for moving domains the node positions, the
+mesh generation and the recipe that rebuilds it, and the volume ledger), time, proposed step,
+counters, the next output index, the controller state, the scene's extra state and a hash of the
+configuration. ``resume=True`` restarts from the newest checkpoint, rebuilding the mesh it was
+written on; the continued run performs exactly the operations of an uninterrupted one, so it
+reproduces it to round-off (tested to 1e-10, also across a remesh).
 """
 
 from __future__ import annotations
@@ -44,8 +53,11 @@ from typing import Any
 import numpy as np
 from mpi4py import MPI
 
-from femseg.checkpoint import DofKeys, latest_checkpoint, load_checkpoint, save_checkpoint
+from femseg.checkpoint import (
+    DofKeys, latest_checkpoint, load_checkpoint, read_checkpoint_meta, save_checkpoint,
+)
 from femseg.errors import FemsegError, require_choice, require_int, require_positive, require_range
+from femseg.problem import FixedProblem, Problem
 from femseg.species import SpeciesSystem
 
 __all__ = ["SCHEME_ORDER", "CheckpointPolicy", "StepControl", "TimeStepper"]
@@ -156,10 +168,11 @@ class _Clock:
 
 
 class TimeStepper:
-    """Advance a :class:`SpeciesSystem` in time (see the module docstring).
+    """Advance a :class:`~femseg.problem.Problem` in time (see the module docstring).
 
     Args:
-        system: the species system; its ``dt`` Constant is set before every solve.
+        problem: the problem, or a species system (wrapped in a fixed-mesh problem); the
+            system's ``dt`` Constant is set before every solve.
         control: step selection.
         checkpoint: checkpoint policy, or ``None`` for no checkpoints.
         state_getter: returns the caller's extra ``(arrays, meta)`` to store in a checkpoint
@@ -169,20 +182,19 @@ class TimeStepper:
 
     def __init__(
         self,
-        system: SpeciesSystem,
+        problem: Problem | SpeciesSystem,
         control: StepControl,
         *,
         checkpoint: CheckpointPolicy | None = None,
         state_getter: StateGetter | None = None,
         state_setter: StateSetter | None = None,
     ) -> None:
-        if system.dt is None:
+        self.problem = FixedProblem(problem) if isinstance(problem, SpeciesSystem) else problem
+        if self.problem.system.dt is None:
             raise FemsegError("scheme", "the species system has no dt Constant",
                               "a transient system")
-        self.system = system
         self.control = control
         self.policy = checkpoint
-        self._keys = DofKeys(system.V) if checkpoint is not None else None
         self._get_state = state_getter
         self._set_state = state_setter
         self.clock = _Clock(h_try=control.dt)
@@ -190,6 +202,11 @@ class TimeStepper:
         self.checkpoints_written = 0
 
     # -- public state ---------------------------------------------------------------------------
+    @property
+    def system(self) -> SpeciesSystem:
+        """The problem's current species system (a remesh replaces it)."""
+        return self.problem.system
+
     @property
     def t(self) -> float:
         """Current time."""
@@ -201,9 +218,10 @@ class TimeStepper:
         return self.clock.counters.as_dict()
 
     # -- stepping -------------------------------------------------------------------------------
-    def _solve(self, h: float, scheme: str) -> None:
-        system = self.system
+    def _solve(self, t: float, h: float, scheme: str) -> None:
         clock = self.clock
+        self.problem.prepare(t, h, scheme)
+        system = self.system
         guess = None
         if clock.counters.steps > 0 and clock.h_prev > 0.0:
             guess = system.C_old + (h / clock.h_prev) * (system.C_old - system.C_older)
@@ -224,34 +242,38 @@ class TimeStepper:
     def _fixed_step(self, h: float) -> None:
         scheme = self.control.scheme
         clock = self.clock
-        restart = clock.counters.steps == 0 or abs(h - clock.h_prev) > 1e-12 * h
-        self._solve(h, "euler" if scheme == "bdf2" and restart else scheme)
-        self.system.advance()
+        restart = (self.problem.restarted or clock.counters.steps == 0
+                   or abs(h - clock.h_prev) > 1e-12 * h)
+        self._solve(clock.t, h, "euler" if scheme == "bdf2" and restart else scheme)
+        self.problem.accept(clock.t + h)
 
     def _adaptive_step(self, h: float, t_end: float) -> tuple[float, float]:
         """One accepted step by step doubling; returns (step taken, error estimate)."""
-        control, system, clock = self.control, self.system, self.clock
+        control, problem, clock = self.control, self.problem, self.clock
         p = control.order
         span = max(t_end - clock.t_start, h)
+        t = clock.t
         while True:
-            C0, C00, h_prev = system.C_old.copy(), system.C_older.copy(), clock.h_prev
+            snap, h_prev = problem.snapshot(), clock.h_prev
             try:
-                self._solve(h, control.scheme)
-                C_full = system.C.copy()
-                self._solve(0.5 * h, control.scheme)
-                system.advance()
+                self._solve(t, h, control.scheme)
+                C_full = self.system.C.copy()
+                problem.cancel()
+                self._solve(t, 0.5 * h, control.scheme)
+                problem.accept(t + 0.5 * h, final=False)
                 clock.h_prev = 0.5 * h
-                self._solve(0.5 * h, control.scheme)
-                err = self._norm(system.C - C_full) / (2**p - 1)
+                self._solve(t + 0.5 * h, 0.5 * h, control.scheme)
+                err = self._norm(self.system.C - C_full) / (2**p - 1)
             except FemsegError as error:
                 if error.field != "numerics.picard":
                     raise
                 err = math.inf
             ratio = err * span / (control.tol * h)
             if ratio <= 1.0:
-                system.advance()
+                problem.accept(t + h)
                 return h, err
-            system.C_old[:], system.C_older[:], clock.h_prev = C0, C00, h_prev
+            problem.restore(snap)
+            clock.h_prev = h_prev
             clock.counters.rejected += 1
             factor = control.min_shrink if not math.isfinite(ratio) else ratio ** (-1.0 / p)
             h *= max(control.min_shrink, control.safety * factor)
@@ -289,11 +311,11 @@ class TimeStepper:
     # -- checkpoints ----------------------------------------------------------------------------
     def _checkpoint(self) -> None:
         policy, clock, system = self.policy, self.clock, self.system
-        arrays = {"C_old": system.C_old, "C_older": system.C_older}
+        arrays, problem_meta = self.problem.checkpoint_state()
         extra_meta: dict[str, Any] = {}
         if self._get_state is not None:
             extra_arrays, extra_meta = self._get_state()
-            arrays.update({f"extra/{name}": a for name, a in extra_arrays.items()})
+            arrays = {**arrays, **{f"extra/{name}": a for name, a in extra_arrays.items()}}
         counters = clock.counters
         meta = {
             "config_hash": policy.config_hash,
@@ -302,10 +324,11 @@ class TimeStepper:
             "t": clock.t, "t_start": clock.t_start, "h_try": clock.h_try, "h_prev": clock.h_prev,
             "next_output": clock.next_output, "stopped": clock.stopped,
             "counters": counters.as_dict(),
+            "problem": problem_meta,
             "extra": extra_meta,
         }
         target = Path(policy.directory) / f"step_{counters.steps:08d}.npz"
-        save_checkpoint(target, self._keys, arrays, meta)
+        save_checkpoint(target, DofKeys(system.V), arrays, meta)
         clock.last_checkpoint = counters.steps
         self.checkpoints_written += 1
         if system.comm.rank == 0:
@@ -318,20 +341,22 @@ class TimeStepper:
         policy = self.policy
         if policy is None:
             raise FemsegError("resume", "no checkpoint directory configured", "a checkpoint policy")
-        path = latest_checkpoint(policy.directory, comm=self.system.comm)
+        comm = self.system.comm
+        path = latest_checkpoint(policy.directory, comm=comm)
         if path is None:
             return False
-        arrays, meta = load_checkpoint(path, self._keys)
+        meta = read_checkpoint_meta(path, comm=comm)
         if meta["config_hash"] != policy.config_hash:
             raise FemsegError("resume", f"{path.name} was written with a different configuration",
                               "the configuration of the interrupted run (or start afresh)")
         if meta["scheme"] != self.control.scheme or meta["n_species"] != self.system.n:
             raise FemsegError("resume", f"{path.name} has another scheme or species count",
                               f"scheme {meta['scheme']}, {meta['n_species']} species")
-        system, clock = self.system, self.clock
-        system.C_old[:] = arrays.pop("C_old")
-        system.C_older[:] = arrays.pop("C_older")
-        system.C[:] = system.C_old
+        problem_meta = meta.get("problem", {})
+        self.problem.resume_domain(problem_meta)
+        arrays, _ = load_checkpoint(path, DofKeys(self.system.V))
+        self.problem.load_state(arrays, problem_meta)
+        clock = self.clock
         clock.t, clock.t_start = meta["t"], meta["t_start"]
         clock.h_try, clock.h_prev = meta["h_try"], meta["h_prev"]
         clock.next_output, clock.stopped = meta["next_output"], meta["stopped"]
@@ -356,12 +381,15 @@ class TimeStepper:
         on_output: Callable[[int, float, TimeStepper], bool | None] | None = None,
         on_step: Callable[[TimeStepper], None] | None = None,
         resume: bool = False,
+        stops: Sequence[float] = (),
     ) -> dict[str, Any]:
         """Advance from the current state (``system.C_old``) to ``t_end``.
 
         Args:
             t_end: final time (> current time unless resuming a finished run).
             outputs: output times in ``[t, t_end]``; each is hit exactly.
+            stops: further times hit exactly without an output (e.g. the feed switches of a
+                modulated heap, where the kinematics jump).
             on_output: ``on_output(k, t, stepper)`` at output ``k``; returning ``True`` stops the
                 run there (e.g. a steady state was detected).
             on_step: called after every accepted step (progress bars, or a simulated kill).
@@ -388,8 +416,12 @@ class TimeStepper:
             if on_output is not None and on_output(k, times[k], self):
                 stopped = True
                 break
+        breaks = np.array(sorted({float(t) for t in stops if clock.t_start < t < t_end}))
         while not stopped and clock.t < t_end:
             t_stop = times[clock.next_output] if clock.next_output < len(times) else t_end
+            ahead = breaks[breaks > clock.t + 1e-12 * max(1.0, abs(clock.t))]
+            if ahead.size and ahead[0] < t_stop:
+                t_stop = float(ahead[0])
             self._advance_to(t_stop, t_end)
             if on_step is not None:
                 on_step(self)

@@ -16,14 +16,25 @@ Boundaries: ``free_surface``, ``vertical_wall`` and ``inclined_wall`` (the wall 
 walls (:mod:`femseg.motion`) keeps the exact polygon. The same builder rebuilds the mesh when the
 discharge remeshes (``generation`` counts the rebuilds).
 
-Lengths in m (SI), like the discharge kinematics. A point of the layer (its bottom's wall end, or
-the surface's corner) closer than ``snap`` to the wall kink is placed on the kink (a step that
-ends when the moving point reaches the kink remeshes there).
+Lengths in m (SI), like the discharge kinematics.
+
+Passing the wall kink. The kink is a fixed node while it is on the boundary, so the two moving
+corners of the layer cannot slide through it; the discharge remeshes around it:
+
+* the layer bottom's wall end (an interface node, anywhere on the wall without changing the
+  material polygon) skips a window of ``kink_gap`` on either side of the kink: while its exact
+  position is inside the window it is placed ``kink_gap`` down the inclined wall
+  (:func:`interface_wall_node`); the run remeshes when it enters the window;
+* the surface's corner (on the exterior boundary, so it must stay exact) is merged with the kink
+  when it is closer than ``snap`` (a step ending just before the switch remeshes there).
 """
 
 from __future__ import annotations
 
 import dolfinx_solver  # noqa: F401  (must precede dolfinx)
+
+import itertools
+import math
 
 import gmsh
 from mpi4py import MPI
@@ -32,7 +43,7 @@ from femseg.domain import Domain, gmsh_domain
 from femseg.errors import require_positive, require_range
 from femseg.kinematics.discharge import DischargeGeometry
 
-__all__ = ["material_outline", "build_material_domain"]
+__all__ = ["build_material_domain", "interface_wall_node", "kink_window", "material_outline"]
 
 Point = tuple[float, float]
 
@@ -41,9 +52,44 @@ def _close(a: Point, b: Point, tol: float) -> bool:
     return abs(a[0] - b[0]) <= tol and abs(a[1] - b[1]) <= tol
 
 
-def material_outline(geometry: DischargeGeometry, z_c: float, *, snap: float | None = None
-                     ) -> dict[str, list[list[Point]]]:
+def kink_window(geometry: DischargeGeometry, gap: float) -> tuple[float, float]:
+    """Low points ``(z_lo, z_hi)`` between which the layer bottom's wall end is within ``gap``
+    of the kink (``gap`` below it on the inclined wall, ``gap`` above it on the vertical wall)."""
+    g = geometry
+    beta = g.hopper.beta
+    x, z = gap * math.cos(beta), g.hopper.H_c - gap * math.sin(beta)
+    z_lo = z - (g.half_width - x) * g.tan_eta + g.interface_drop
+    z_hi = g.z_switch + g.interface_drop + gap
+    return z_lo, z_hi
+
+
+def interface_wall_node(geometry: DischargeGeometry, z_c: float, gap: float, *,
+                        closed: bool = True) -> Point:
+    """Mesh position of the layer bottom's wall end at low point ``z_c``.
+
+    The exact point (:meth:`DischargeGeometry.interface_wall_point`), except inside the
+    :func:`kink_window` (upper end included if ``closed``, as the builder does at the window's
+    entry; excluded for the motion up to it), where it is ``gap`` down the inclined wall.
+    """
+    z_lo, z_hi = kink_window(geometry, gap)
+    tol = 1e-9 * geometry.hopper.W
+    inside = z_lo < z_c <= z_hi + tol if closed else z_lo < z_c < z_hi - tol
+    if gap > 0.0 and inside:
+        beta = geometry.hopper.beta
+        return gap * math.cos(beta), geometry.hopper.H_c - gap * math.sin(beta)
+    return geometry.interface_wall_point(z_c)
+
+
+def material_outline(geometry: DischargeGeometry, z_c: float, *, kink_gap: float = 0.0,
+                     snap: float | None = None) -> dict[str, list[list[Point]]]:
     """The straight pieces of the material's boundary and interface at low point ``z_c``.
+
+    Args:
+        geometry: the discharging hopper.
+        z_c: low point of the V.
+        kink_gap: window of the layer bottom's wall end around the kink (module docstring).
+        snap: distance below which the surface's corner is merged with the kink (default
+            ``1e-7 W``).
 
     Returns:
         name -> list of polylines (each a list of points); names ``outlet``, ``symmetry_bulk``,
@@ -60,11 +106,10 @@ def material_outline(geometry: DischargeGeometry, z_c: float, *, snap: float | N
     require_range("z_c", z_c, g.z_end, g.z_c0 + snap, lo_open=True, units="m")
     W2, kink = g.half_width, g.kink
     z_i = z_c - g.interface_drop
-    corner, p_i = g.corner(z_c), g.interface_wall_point(z_c)
+    corner = g.corner(z_c)
+    p_i = interface_wall_node(g, z_c, kink_gap)
     if _close(corner, kink, snap):
         corner = kink
-    if _close(p_i, kink, snap):
-        p_i = kink
     wall: list[Point] = [(g.x1, 0.0)]
     if corner[1] > kink[1] and corner != kink:
         wall.append(kink)
@@ -88,7 +133,8 @@ def material_outline(geometry: DischargeGeometry, z_c: float, *, snap: float | N
 
 
 def build_material_domain(geometry: DischargeGeometry, z_c: float, *, h_layer: float,
-                          h_bulk: float, grading: float = 3.0, snap: float | None = None,
+                          h_bulk: float, grading: float = 3.0, kink_gap: float | None = None,
+                          snap: float | None = None,
                           comm: MPI.Comm = MPI.COMM_WORLD, generation: int = 0) -> Domain:
     """Mesh of the material region at low point ``z_c`` (see the module docstring).
 
@@ -99,7 +145,9 @@ def build_material_domain(geometry: DischargeGeometry, z_c: float, *, h_layer: f
         h_bulk: cell size in the bulk far from the layer (m), ``>= h_layer``.
         grading: the size grows from ``h_layer`` to ``h_bulk`` over ``grading * h_bulk`` below
             the layer bottom.
-        snap: distance below which a moving corner is merged with the wall kink (m).
+        kink_gap: window of the layer bottom's wall end around the kink (m, default
+            ``h_layer/4``; module docstring).
+        snap: distance below which the surface's corner is merged with the wall kink (m).
         comm: communicator the mesh is distributed over.
         generation: 0 for the initial mesh, +1 for every remesh.
 
@@ -114,7 +162,9 @@ def build_material_domain(geometry: DischargeGeometry, z_c: float, *, h_layer: f
     require_range("h_layer", h_layer, 0.0, 0.5 * g.delta, lo_open=True, units="m")
     require_range("h_bulk", h_bulk, h_layer, 0.5 * g.half_width, units="m")
     require_positive("grading", grading)
-    outline = material_outline(g, z_c, snap=snap)
+    kink_gap = 0.25 * h_layer if kink_gap is None else kink_gap
+    require_range("kink_gap", kink_gap, 0.0, h_layer, units="m")
+    outline = material_outline(g, z_c, kink_gap=kink_gap, snap=snap)
 
     def build() -> None:
         geo = gmsh.model.geo
@@ -128,7 +178,7 @@ def build_material_domain(geometry: DischargeGeometry, z_c: float, *, h_layer: f
         lines: dict[str, list[int]] = {}
         for name, polylines in outline.items():
             for poly in polylines:
-                for a, b in zip(poly[:-1], poly[1:], strict=True):
+                for a, b in itertools.pairwise(poly):
                     lines.setdefault(name, []).append(geo.addLine(point(a), point(b)))
         # loops: bulk = outlet, symmetry up, interface to the wall, wall down (reversed)
         bulk_loop = geo.addCurveLoop(lines["outlet"] + lines["symmetry_bulk"]
@@ -143,8 +193,7 @@ def build_material_domain(geometry: DischargeGeometry, z_c: float, *, h_layer: f
         walls: dict[str, list[int]] = {}
         for name in ("wall_bulk", "wall_layer"):
             for poly in outline[name]:
-                for (a, b), line in zip(zip(poly[:-1], poly[1:], strict=True), lines[name],
-                                        strict=True):
+                for (a, b), line in zip(itertools.pairwise(poly), lines[name], strict=True):
                     kind = "vertical_wall" if max(abs(a[0]), abs(b[0])) <= 1e-12 else \
                         "inclined_wall"
                     walls.setdefault(kind, []).append(line)
@@ -178,6 +227,7 @@ def build_material_domain(geometry: DischargeGeometry, z_c: float, *, h_layer: f
     options = {"Mesh.Algorithm": 6, "Mesh.MeshSizeMax": h_bulk, "Mesh.MeshSizeMin": 0.0}
     return gmsh_domain(build, comm=comm, model_name="femseg_hopper_material", options=options,
                        geometry=g, attrs={"z_c": float(z_c), "h_layer": float(h_layer),
-                                          "h_bulk": float(h_bulk), "grading": float(grading)},
+                                          "h_bulk": float(h_bulk), "grading": float(grading),
+                                          "kink_gap": float(kink_gap)},
                        generation=generation)
 

@@ -152,7 +152,7 @@ def test_exchange_identity_and_sign(bulk, t):
     """q = accumulated u_r.n returns to 0 at the centre; bulk -> layer near the wall only."""
     g = SEED
     kin = DischargeKinematics(g, bulk[1], d_bar=2.3e-3)
-    kin.z_c, kin.rate = kin.surface_state(t)
+    kin.set_surface(float(g.z_c(t)))
     flux = kin.layer_flux(n=801)
     assert flux.identity < 1e-10  # measured 4e-12 (vertical), 4e-12 (converging)
     sign = np.sign(flux.exchange[1:-1])
@@ -167,10 +167,10 @@ def test_exchange_identity_and_sign(bulk, t):
 
 
 def test_layer_profile_and_step_rate(bulk):
-    """Vertical section: u = u_s exp(k z'/delta) along verticals; the step's secant rate."""
+    """Vertical section: u = u_s exp(k z'/delta) along verticals; the rate is the secant."""
     g = SEED
     kin = DischargeKinematics(g, bulk[1], d_bar=2.3e-3)
-    kin.z_c, kin.rate = kin.surface_state(1.0)
+    kin.set_surface(float(g.z_c(1.0)))
     x = 0.07
     zs = kin.z_c + (g.half_width - x) * g.tan_eta
     zp = np.linspace(-0.95, -0.05, 10) * g.delta
@@ -181,9 +181,7 @@ def test_layer_profile_and_step_rate(bulk):
     np.testing.assert_allclose(u, u_s * np.exp(LAYER_K * zp / g.delta), rtol=1e-6)
     G, dG, _ = layer_profile(np.array([-1.0, 0.0]))
     assert G == pytest.approx([0.0, 1.0], abs=1e-15) and dG[0] / dG[1] == pytest.approx(0.1)
-    # a converging step: -secant * span at the midpoint carries exactly Q/2 (A quadratic in z_c)
+    # a converging step: the rate at the midpoint configuration is the surface nodes' secant
     t0, t1 = g.t_switch + 0.2, g.t_switch + 0.35
-    kin.begin_step(t0, t1)
-    z_mid, rate = kin.surface_state(0.5 * (t0 + t1))
-    assert z_mid == pytest.approx(0.5 * float(g.z_c(t0) + g.z_c(t1)), abs=1e-15)
-    assert -rate * float(g.span(z_mid)) == pytest.approx(0.5 * g.Q, rel=1e-13)
+    z0, z1 = float(g.z_c(t0)), float(g.z_c(t1))
+    assert kin.descent_rate(0.5 * (z0 + z1)) == pytest.approx((z1 - z0) / (t1 - t0), rel=1e-12)

@@ -89,6 +89,7 @@ from dataclasses import dataclass
 import numpy as np
 import ufl
 from dolfinx import fem
+from mpi4py import MPI
 
 from femseg.domain import Domain
 from femseg.errors import FemsegError, require_positive, require_range
@@ -514,12 +515,14 @@ class DischargeKinematics:
     :mod:`femseg.meshes.hopper_material` (regions ``layer``/``bulk``; boundaries ``free_surface``,
     ``vertical_wall``, ``inclined_wall``, ``symmetry``, ``outlet``), SI units.
 
-    ``update(t, domain)`` evaluates the fields on the domain's *current* node positions with the
-    surface at time ``t``. Inside a step :meth:`begin_step` makes it consistent with the mesh
-    motion: the surface position is interpolated linearly between ``z_c(t_old)`` and
-    ``z_c(t_new)`` (as the nodes move), and the descent rate is the step's secant
-    ``(z_c(t_new) - z_c(t_old))/dt`` (= the mesh velocity of the surface nodes), so the free
-    surface stays an exact discrete streamline of ``u - u_m``.
+    ``update(t, domain)`` evaluates the fields on the domain's *current* node positions. The
+    surface is taken from the mesh itself (the low point ``z_c`` through the free-surface nodes),
+    so the fields match whatever configuration a scheme assembles on; the descent rate is
+    ``dz_c/dt = -(Q/2)/l(z_c)``. On the midpoint configuration of a step (Euler and
+    Crank-Nicolson, :mod:`femseg.ale`) this *is* the mesh velocity of the surface nodes,
+    ``(z_c^{n+1} - z_c^n)/dt``, exactly: ``A(z_c)`` is quadratic in ``z_c`` in each section, so its
+    secant is its slope at the midpoint (a step must not straddle the switch). The free surface is
+    then an exact discrete streamline of ``u - u_m``.
 
     Args:
         geometry: the descending V (``delta`` is the layer thickness).
@@ -551,27 +554,30 @@ class DischargeKinematics:
             raise FemsegError("bulk", f"the bulk mesh ends at {bulk.height:.4g} m, below the "
                               f"surface's highest point {top:.4g} m", "a taller bulk mesh")
         self.domain: Domain | None = None
-        self._step: tuple[float, float] | None = None
         self.t: float | None = None
         self.z_c: float = geometry.z_c0
-        self.rate: float = float(geometry.descent_rate(0.0))
+        self.rate: float = self.descent_rate(geometry.z_c0)
 
-    # -- step consistency -------------------------------------------------------------------------
-    def begin_step(self, t_old: float, t_new: float) -> None:
-        """Declare the step ``t_old -> t_new`` whose mesh motion the next updates must match."""
-        self._step = (float(t_old), float(t_new))
+    def descent_rate(self, z_c: float) -> float:
+        """``dz_c/dt = -(Q/2)/l(z_c)`` (module docstring)."""
+        return -0.5 * self.geometry.Q / float(self.geometry.span(z_c))
 
-    def surface_state(self, t: float) -> tuple[float, float]:
-        """``(z_c, dz_c/dt)`` used at time ``t`` (linear/secant inside the declared step)."""
+    def set_surface(self, z_c: float) -> None:
+        """Place the surface at low point ``z_c`` without a mesh (for :meth:`psi`, diagnostics)."""
+        self.z_c = float(z_c)
+        self.rate = self.descent_rate(self.z_c)
+
+    def surface_low_point(self) -> float:
+        """``z_c`` of the free surface of the current mesh (collective)."""
+        X = self.flow.dof_coordinates()[self._surface]
         g = self.geometry
-        if self._step is not None:
-            t0, t1 = self._step
-            h = t1 - t0
-            if h > 0.0 and t0 - 1e-12 * h <= t <= t1 + 1e-12 * h:
-                z0, z1 = float(g.z_c(t0)), float(g.z_c(t1))
-                theta = (t - t0) / h
-                return (1.0 - theta) * z0 + theta * z1, (z1 - z0) / h
-        return float(g.z_c(t)), float(g.descent_rate(t))
+        local = np.array([np.sum(X[:, 1] + (X[:, 0] - g.half_width) * g.tan_eta), X.shape[0]])
+        total = np.zeros(2)
+        self.domain.comm.Allreduce(local, total, op=MPI.SUM)
+        if total[1] == 0:
+            raise FemsegError("domain", "the domain has no free_surface nodes",
+                              "a material domain (femseg.meshes.hopper_material)")
+        return float(total[0] / total[1])
 
     # -- the fields -------------------------------------------------------------------------------
     def _attach(self, domain: Domain) -> None:
@@ -597,7 +603,8 @@ class DischargeKinematics:
         if domain is not self.domain:
             self._attach(domain)
         self.t = float(t)
-        self.z_c, self.rate = self.surface_state(t)
+        self.z_c = self.surface_low_point()
+        self.rate = self.descent_rate(self.z_c)
         X = self.flow.dof_coordinates()
         psi = self.bulk.psi(X[:, 0], X[:, 1])
         L = self._psi_layer

@@ -1,0 +1,947 @@
+"""Hopper discharge: a polydisperse flowing layer on a descending V surface over the bulk (ch. 5).
+
+The seed's §5.3 on one moving mesh. The left half of the quasi-2D hopper of fig. 5.1(a) holds the
+material below a V-shaped free surface at angle eta that descends as the hopper empties at the
+rate Q (:class:`~femseg.kinematics.discharge.DischargeGeometry`, derived in MOVING.md §3). A
+flowing layer of constant thickness delta = 15 d_bar runs down the surface over the bulk; the
+bulk velocity is eq. (5.4) with continuity (b = 3 d_bar), solved once on the whole hopper, and the
+layer's exponential profile (k = 2.3) is fed by the bulk-layer exchange
+(:class:`~femseg.kinematics.discharge.DischargeKinematics`: one continuous P2 stream function, so
+the discrete velocity is exactly divergence-free, the walls and the symmetry line are exact
+streamlines and the free surface is one relative to the mesh). Each species obeys eq. (5.1)
+with the percolation velocity (5.2)-(5.3) acting in the layer only, along the surface normal,
+and D = C_D gamma_dot d_bar^2 (5.5) in layer and bulk.
+
+Numerics. P1 concentrations on the material mesh (:mod:`femseg.meshes.hopper_material`: layer
+and bulk regions conforming to the interface), conservative ALE (:mod:`femseg.ale`, forms of
+:mod:`femseg.forms.transport` assembled on each step's midpoint configuration), Crank-Nicolson
+by default (backward Euler available; BDF2 is not offered: its mesh-velocity combination does not
+keep the free surface an exact streamline of the descent rate used here), SUPG along the
+species-independent velocity (``supg = "bulk"``), one linearly implicit Picard sweep per step,
+the split operator A_base + A_seg[s_i] (the shared part once per step). Mesh motion
+(:mod:`femseg.motion`): the free-surface and interface nodes move with the surface (the layer
+band translates where the wall is vertical), the walls and the symmetry line are sliding, the
+outlet is fixed, the rest follows by harmonic extension. The mesh is rebuilt when its quality
+requires it (smallest angle, area ratio), and at the two events of the geometry: when the
+interface's wall end reaches the wall kink and just before the surface does (the switch to the
+converging section). Each rebuild moves the species by P1 interpolation with their volumes
+restored (``numerics.restore_volume``; the defect before restoring is reported).
+
+The run ends when the layer bottom reaches the outlet on the centre line (plus one layer cell):
+with the seed's geometry at V_d/V_t = 0.98 (the last 2 % are the V's tip inside the converging
+section, where a layer of constant thickness over a bulk no longer fits).
+
+Units: the scene file uses mm, mm^2/s, deg and s (SPEC §8); internally SI (m, s), as the hopper
+kinematics. ``summary.json`` echoes the inputs with their units.
+
+Outputs (``out``): ``summary.json`` (budgets per species: initial = in hopper + discharged;
+remeshes with their volume defects; exchange identity; descent check; timings);
+``maps/abar_t<t>.png`` (mean size over the whole hopper, reflected, fig. 5.2 middle row);
+``profiles/width_t<t>.csv`` (mean size across the width at fixed heights, fig. 5.2 bottom row);
+``layer/layer_t<t>.csv``/``.png`` (the flowing layer in (x~, z~) and its bottom, fig. 5.4);
+``discharge.csv``/``.png`` (a_d/a_t against V_d/V_t, fig. 5.7); ``psd.csv``/``.png``
+(discharged distributions at V_d/V_t = 0, 0.5, 1, fig. 5.8); ``fields/state_t<t>.npz`` (node
+coordinates in mm and concentrations: an initial state for another run) and ``fields/*.bp``.
+"""
+
+from __future__ import annotations
+
+import dolfinx_solver  # noqa: F401  (must precede dolfinx)
+
+import io
+import math
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from dolfinx import fem, geometry
+from dolfinx import mesh as dmesh
+from mpi4py import MPI
+
+from femseg.config import OUTPUTS, Field, Params, Section, register_schema, validate
+from femseg.domain import Domain
+from femseg.errors import FemsegError
+from femseg.forms.transport import TransportTerms
+from femseg.kinematics.discharge import (
+    BulkStreamFunction,
+    DischargeGeometry,
+    DischargeKinematics,
+)
+from femseg.kinematics.hopper import solve_bulk_velocity
+from femseg.meshes.hopper import HopperGeometry, build_hopper_mesh
+from femseg.meshes.hopper_material import build_material_domain, interface_wall_node, kink_window
+from femseg.output import FieldWriter, OutputDir, atomic_write_bytes, new_figure
+from femseg.problem import MovingProblem, RemeshPolicy
+from femseg.scenes.mixture_input import build_mixture, mixture_section, scoped
+from femseg.segregation import DensitySegregation, SizeSegregation
+from femseg.species import PicardOptions, SpeciesSystem
+from femseg.timestepping import StepControl, TimeStepper
+
+__all__ = ["SCHEMA", "DischargeModel", "HopperDischarge", "build_model", "run"]
+
+MM = 1e-3
+
+
+def _mixture() -> Section:
+    """The shared ``[mixture]`` section with the seed's log-normal case as the default."""
+    base = mixture_section(distribution="lognormal", a_max=1.5, d_alpha=0.03, d=2.0,
+                           discrete=True, doc="initial mixture (ch. 5: truncated log-normal)")
+    entries = [replace(e, default=0.27) if e.name == "mu" else e for e in base.entries]
+    return Section(base.name, *entries, doc=base.doc)
+
+
+SCHEMA = Section(
+    "hopper",
+    Section(
+        "hopper",
+        Field("W", float, default=400.0, units="mm", lo=0.0, lo_open=True, doc="inlet width"),
+        Field("W_o", float, default=60.0, units="mm", lo=0.0, lo_open=True, doc="outlet width"),
+        Field("beta", float, default=65.0, units="deg", lo=0.0, hi=90.0, lo_open=True,
+              hi_open=True, doc="wall inclination from the horizontal"),
+        Field("H", float, default=840.0, units="mm", lo=0.0, lo_open=True,
+              doc="fill height H_v + H_c"),
+        Field("T", float, default=12.0, units="mm", lo=0.0, lo_open=True,
+              doc="gap thickness (reported only)"),
+        Field("eta", float, default=25.0, units="deg", lo=0.0, hi=90.0, lo_open=True,
+              hi_open=True, doc="V-surface angle (not printed in the seed: a repose angle)"),
+        Field("Q", float, default=40000.0, units="mm^2/s", lo=0.0, lo_open=True,
+              doc="2-D discharge rate of the whole hopper (seed: ~0.04 m^2/s, see docs)"),
+        Field("b", float, default=3.0, lo=1.5, hi=4.5, doc="kinematic length b/d_bar, eq. 5.4"),
+        Field("delta", float, default=15.0, lo=1.0, hi=100.0, doc="layer thickness / d_bar"),
+        Field("C_D", float, default=0.1, lo=0.0, lo_open=True, doc="D = C_D gamma d^2, eq. 5.5"),
+        doc="geometry and kinematics (fig. 5.1, §5.3)",
+    ),
+    _mixture(),
+    Section(
+        "segregation",
+        Field("B", float, default=0.26, lo=0.0, lo_open=True, doc="eq. 5.3"),
+        Field("C_D", float, default=0.081, lo=0.0, lo_open=True, doc="eq. 3.12 (density)"),
+        Field("enabled", bool, default=True, doc="false: advection-diffusion only"),
+    ),
+    Section(
+        "initial",
+        Field("state", str, default="mixed", choices=("mixed", "file"),
+              doc="well mixed, or a state file written by a femseg run (fields/state_*.npz)"),
+        Field("file", str, required=False, doc="path of the state file (state = file)"),
+    ),
+    Section(
+        "numerics",
+        Field("h_layer", float, default=6.0, units="mm", lo=0.0, lo_open=True,
+              doc="cell size in the layer (at most delta/2)"),
+        Field("h_bulk", float, default=15.0, units="mm", lo=0.0, lo_open=True,
+              doc="cell size in the bulk"),
+        Field("grading", float, default=3.0, lo=0.0, lo_open=True,
+              doc="size ramp below the layer, in units of h_bulk"),
+        Field("h_kinematics", float, default=5.0, units="mm", lo=0.0, lo_open=True,
+              doc="mesh size of the bulk-velocity solve (eq. 5.4)"),
+        Field("scheme", str, default="cn", choices=("cn", "euler")),
+        Field("dt", float, default=0.02, units="s", lo=0.0, lo_open=True),
+        Field("supg", str, default="bulk", choices=("bulk", "off")),
+        Field("picard_sweeps", int, default=1, lo=0,
+              doc="fixed Picard sweeps per step (0: iterate to picard_tol)"),
+        Field("picard_tol", float, default=1e-8, lo=0.0, lo_open=True),
+        Field("picard_max", int, default=50, lo=1),
+        Field("quadrature_degree", int, default=2, lo=1, hi=8),
+        Field("min_angle", float, default=18.0, units="deg", lo=0.0, hi=60.0,
+              doc="remesh when a corner angle falls below this"),
+        Field("min_area_ratio", float, default=0.35, lo=0.0, hi=1.0,
+              doc="remesh when a cell shrinks below this fraction of its built area"),
+        Field("restore_volume", bool, default=True,
+              doc="restore every species' volume at each remesh"),
+    ),
+    Section(
+        "run",
+        Field("times", list[float], default=[0.0, 1.5, 3.0, 4.5, 6.0], units="s", lo=0.0,
+              doc="times of the maps and width profiles (fig. 5.2)"),
+        Field("layer_times", list[float], default=[2.4], units="s", lo=0.0,
+              doc="times of the layer map (fig. 5.4)"),
+        Field("heights", list[float], default=[150.0, 300.0, 450.0], units="mm", lo=0.0,
+              lo_open=True, doc="heights of the width profiles"),
+        Field("fractions", list[float], default=[0.0, 0.5, 1.0], lo=0.0, hi=1.0,
+              doc="V_d/V_t of the discharged PSDs (1: the last step)"),
+        Field("t_end", float, required=False, units="s", lo=0.0, lo_open=True,
+              doc="end time (default: as far as the geometry allows)"),
+        Field("checkpoint_every", int, default=100, lo=1, doc="steps between checkpoints"),
+        Field("line_points", int, default=161, lo=2, hi=100000),
+    ),
+    OUTPUTS,
+)
+register_schema("hopper", SCHEMA)
+
+
+# -- model ----------------------------------------------------------------------------------------
+@dataclass(frozen=True, slots=True, kw_only=True)
+class DischargeModel:
+    """Dimensional (SI) model of one discharge, from validated scene parameters.
+
+    Attributes:
+        geometry: hopper, V surface, discharge rate, layer thickness.
+        values: species values (diameters in mm, or densities in kg/m^3).
+        fractions: initial volume fractions.
+        units: units of ``values``.
+        segregation: (n, n) matrix S_ij in m (eq. 5.3 or 3.12), zero when disabled.
+        d_bar: mean particle diameter (m).
+        b: kinematic length of eq. (5.4) (m).
+        C_D: constant of eq. (5.5).
+        class_widths: widths of the species' classes in ``values`` units (pdf = f / width), or
+            None for discrete species.
+        groups: derived numbers for the summary.
+    """
+
+    geometry: DischargeGeometry
+    values: np.ndarray
+    fractions: np.ndarray
+    units: str
+    segregation: np.ndarray
+    d_bar: float
+    b: float
+    C_D: float
+    class_widths: np.ndarray | None
+    groups: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def n(self) -> int:
+        """Number of species."""
+        return int(self.values.size)
+
+    @property
+    def mean_value(self) -> float:
+        """Volume mean of the values in the feed (a_t of fig. 5.7 for a mixed start)."""
+        return float(self.fractions @ self.values)
+
+
+def build_model(config: Mapping[str, Any]) -> DischargeModel:
+    """Mixture, segregation matrix, geometry and kinematic constants of a scene file.
+
+    Raises:
+        FemsegError: naming the scene-file key (``hopper.H``, ``hopper.eta``, ``mixture.*``).
+    """
+    p = config if isinstance(config, Params) else validate(config, SCHEMA)
+    hp, m, s = p.hopper, p.mixture, p.segregation
+    if hp.W_o >= hp.W:
+        raise FemsegError("hopper.W_o", f"got {hp.W_o:g} mm", f"(0, W = {hp.W:g}) mm")
+    H_c = 0.5 * (hp.W - hp.W_o) * math.tan(math.radians(hp.beta))
+    if hp.H <= H_c:
+        raise FemsegError("hopper.H", f"got {hp.H:g} mm, not above the converging section",
+                          f"> H_c = (W - W_o) tan(beta)/2 = {H_c:.4g} mm")
+    if hp.eta >= hp.beta:
+        raise FemsegError("hopper.eta", f"got {hp.eta:g} deg", f"(0, beta = {hp.beta:g}) deg")
+    mix = build_mixture(m)
+    if mix.n < 2:
+        raise FemsegError("mixture", "a single species does not segregate", "two or more species")
+    if m.property == "size":
+        S = SizeSegregation(B=s.B).matrix(mix.values, allow_extrapolation=True, field="mixture")
+        d_bar_mm = mix.mean()
+    else:
+        S = DensitySegregation(d=m.d, C_D=s.C_D).matrix(mix.values, allow_extrapolation=True,
+                                                        field="mixture")
+        d_bar_mm = m.d
+    S = np.asarray(S, dtype=float) * MM if s.enabled else np.zeros((mix.n, mix.n))
+    d_bar = d_bar_mm * MM
+    hopper = HopperGeometry(W=hp.W * MM, W_o=hp.W_o * MM, beta_deg=hp.beta,
+                            H_v=(hp.H - H_c) * MM)
+    try:
+        g = DischargeGeometry(hopper=hopper, eta_deg=hp.eta, Q=hp.Q * 1e-6,
+                              delta=hp.delta * d_bar)
+    except FemsegError as err:
+        raise scoped("hopper", err) from None
+    widths = None if mix.bounds is None else np.diff(mix.bounds)
+    groups = {
+        "mean_diameter_mm": d_bar_mm, "delta_mm": g.delta / MM, "b_mm": hp.b * d_bar_mm,
+        "H_c_mm": hopper.H_c / MM, "V_t_m2": g.total_volume, "z_c0_mm": g.z_c0 / MM,
+        "t_switch_s": g.t_switch, "t_empty_s": g.t_empty, "t_layer_at_outlet_s": g.t_end,
+        "descent_rate_vertical_mm_s": g.Q / hopper.W / MM,
+    }
+    return DischargeModel(geometry=g, values=np.asarray(mix.values, dtype=float),
+                          fractions=np.asarray(mix.fractions, dtype=float), units=mix.units,
+                          segregation=S, d_bar=d_bar, b=hp.b * d_bar, C_D=hp.C_D,
+                          class_widths=widths, groups=groups)
+
+
+def bulk_stream_function(model: DischargeModel, *, h: float, comm: MPI.Comm
+                         ) -> BulkStreamFunction:
+    """Eq. (5.4) solved once on the whole half hopper, tall enough for the initial V (SI)."""
+    g = model.geometry
+    hop = g.hopper
+    top = g.corner(g.z_c0)[1]
+    tall = HopperGeometry(W=hop.W, W_o=hop.W_o, beta_deg=hop.beta_deg,
+                          H_v=top - hop.H_c + 2.0 * h)
+    velocity = solve_bulk_velocity(build_hopper_mesh(tall, h=h, comm=comm), q_d=g.Q, b=model.b)
+    return BulkStreamFunction(velocity)
+
+
+# -- point evaluation on the current mesh -----------------------------------------------------------
+def _evaluate(f: fem.Function, points: np.ndarray) -> np.ndarray:
+    """Values of a scalar Function at points ``(n, 2)`` on every rank (NaN outside the mesh)."""
+    msh = f.function_space.mesh
+    n_owned = msh.topology.index_map(2).size_local
+    tree = geometry.bb_tree(msh, 2, entities=np.arange(n_owned, dtype=np.int32), padding=1e-12)
+    pts = np.zeros((points.shape[0], 3))
+    pts[:, :2] = points
+    colliding = geometry.compute_colliding_cells(
+        msh, geometry.compute_collisions_points(tree, pts), pts)
+    offsets = colliding.offsets
+    hit = np.flatnonzero(offsets[1:] > offsets[:-1])
+    values, count = np.zeros(pts.shape[0]), np.zeros(pts.shape[0])
+    if hit.size:
+        cells = colliding.array[offsets[:-1][hit]]
+        values[hit] = f.eval(pts[hit], cells).reshape(hit.size, -1)[:, 0]
+        count[hit] = 1.0
+    total = np.empty_like(values)
+    found = np.empty_like(count)
+    msh.comm.Allreduce(values, total, op=MPI.SUM)
+    msh.comm.Allreduce(count, found, op=MPI.SUM)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(found > 0, total / np.maximum(found, 1.0), np.nan)
+
+
+def _on_wall(g: DischargeGeometry, x: np.ndarray, z: np.ndarray, tol: float) -> np.ndarray:
+    """Points on the wall polyline (vertical above the kink, inclined below)."""
+    H_c = g.hopper.H_c
+    vertical = (np.abs(x) <= tol) & (z >= H_c - tol)
+    inclined = (np.abs((z - (g.x1 - x) * g.tan_beta) * math.cos(g.hopper.beta)) <= tol) & \
+        (z <= H_c + tol)
+    return vertical | inclined
+
+
+# -- the discharge --------------------------------------------------------------------------------
+class HopperDischarge:
+    """One discharge on a moving, remeshed material mesh (see the module docstring).
+
+    Args:
+        model: the dimensional model.
+        h_layer, h_bulk, grading: mesh sizes (m) of :func:`build_material_domain`.
+        h_kinematics: mesh size (m) of the bulk-velocity solve.
+        scheme: ``"cn"`` or ``"euler"``.
+        supg: ``"bulk"`` or ``"off"``.
+        picard: Picard options (default: one linearly implicit sweep per step).
+        quadrature_degree: explicit quadrature degree of the species forms.
+        min_angle_deg, min_area_ratio: remesh thresholds.
+        restore_volume: restore species volumes at every remesh.
+        closure: ``"eliminate"`` (solve n - 1 species, ``c_n = 1 - sum``: sum c = 1 exactly,
+            which the volume restoration of a remesh needs) or ``"all"``.
+        remesh_at: extra times at which the mesh is rebuilt (tests, studies).
+        petsc_options: KSP options of the species solves.
+        comm: communicator.
+
+    Attributes:
+        kinematics: the :class:`DischargeKinematics`.
+        problem: the :class:`~femseg.problem.MovingProblem`.
+        timers: cumulative seconds of ``motion``, ``kinematics``, ``prepare``, ``accept``
+            (ledger and remeshing), ``remesh_build``.
+    """
+
+    def __init__(self, model: DischargeModel, *, h_layer: float, h_bulk: float,
+                 grading: float = 3.0, h_kinematics: float = 5e-3, scheme: str = "cn",
+                 supg: str = "bulk", picard: PicardOptions | None = None,
+                 quadrature_degree: int = 2, min_angle_deg: float = 18.0,
+                 min_area_ratio: float = 0.35, restore_volume: bool = True,
+                 closure: str = "eliminate", remesh_at: tuple[float, ...] = (),
+                 petsc_options: dict | None = None,
+                 comm: MPI.Comm = MPI.COMM_WORLD) -> None:
+        if scheme not in ("cn", "euler"):
+            raise FemsegError("numerics.scheme", f"got {scheme!r}", "cn, euler")
+        g = model.geometry
+        if h_layer > 0.5 * g.delta:
+            raise FemsegError("numerics.h_layer", f"got {h_layer / MM:g} mm",
+                              f"(0, delta/2 = {0.5 * g.delta / MM:.4g}] mm")
+        self.model, self.geometry, self.comm = model, g, comm
+        self.mesh_options = {"h_layer": float(h_layer), "h_bulk": float(max(h_bulk, h_layer)),
+                             "grading": float(grading), "kink_gap": 0.25 * float(h_layer)}
+        self.scheme, self.supg = scheme, supg
+        self.picard = PicardOptions(sweeps=1) if picard is None else picard
+        self.quadrature_degree = quadrature_degree
+        self.closure = closure
+        self.min_angle_deg, self.min_area_ratio = float(min_angle_deg), float(min_area_ratio)
+        self.petsc_options = petsc_options
+        self.timers = {"motion": 0.0, "kinematics": 0.0, "prepare": 0.0, "accept": 0.0,
+                       "remesh_build": 0.0, "bulk_solve": 0.0}
+        start = time.perf_counter()
+        self.kinematics = DischargeKinematics(
+            g, bulk_stream_function(model, h=h_kinematics, comm=comm), d_bar=model.d_bar,
+            C_D=model.C_D)
+        self.timers["bulk_solve"] = time.perf_counter() - start
+        self._motion = None
+        self._t_new = 0.0
+        self._forced: set[float] = set()
+        self._pending_remesh = False
+        self.events = self._events(remesh_at)
+        recipe = {"z_c": g.z_c0}
+        domain = self.build(recipe, 0)
+        self.problem = MovingProblem(
+            domain, kinematics=_TimedKinematics(self.kinematics, self.timers),
+            build_system=self._system, move=self._move, flux_groups={"outlet": ("outlet",)},
+            remesh=RemeshPolicy(needed=self._needed, recipe=self._recipe, build=self.build,
+                                restore_volume=restore_volume),
+            recipe=recipe, t0=0.0)
+
+    # -- geometry events ----------------------------------------------------------------------
+    def _events(self, extra: tuple[float, ...]) -> list[float]:
+        """Times of forced remeshes: the interface's kink window, the switch, ``extra``."""
+        g = self.geometry
+        times = [float(t) for t in extra]
+        z_hi = kink_window(g, self.mesh_options["kink_gap"])[1]
+        if z_hi < g.z_c0:
+            times.append(g.time_of(z_hi))
+        self.switch = g.t_switch
+        self.switch_remesh = self.switch - 1e-9 * max(1.0, self.switch)
+        corner_window = g.z_switch + self.mesh_options["h_layer"]
+        if corner_window < g.z_c0:
+            times.append(g.time_of(corner_window))
+        if self.switch_remesh > 0.0:
+            times.append(self.switch_remesh)
+        self._quiet_window = (g.time_of(max(corner_window, g.z_switch)), self.switch_remesh)
+        self._forced = set(times)
+        return sorted(times)
+
+    @property
+    def stops(self) -> list[float]:
+        """Times every step sequence must hit: the events and the switch itself."""
+        return sorted(set(self.events) | {self.switch})
+
+    @property
+    def t_end(self) -> float:
+        """As far as the geometry allows: the layer bottom one layer cell above the outlet."""
+        g = self.geometry
+        return g.time_of(g.z_end + self.mesh_options["h_layer"])
+
+    # -- building blocks ----------------------------------------------------------------------
+    def build(self, recipe: Mapping[str, Any], generation: int) -> Domain:
+        """The material domain of a recipe ``{"z_c": ...}`` (deterministic: resumes rebuild it)."""
+        start = time.perf_counter()
+        domain = build_material_domain(self.geometry, float(recipe["z_c"]), comm=self.comm,
+                                       generation=generation, **self.mesh_options)
+        self.timers["remesh_build"] += time.perf_counter() - start
+        return domain
+
+    def _recipe(self, domain: Domain, t: float) -> dict[str, Any]:
+        return {"z_c": float(self.geometry.z_c(t))}
+
+    def _needed(self, domain: Domain) -> bool:
+        from femseg.motion import quality
+
+        if self._pending_remesh:
+            self._pending_remesh = False
+            return True
+        q = quality(domain, reference=None if self._motion is None else self._motion.reference)
+        if q["inverted"]:
+            return True
+        t = self._t_new
+        lo, hi = self._quiet_window
+        if lo < t < hi:  # the corner's last vertical edge shrinks to the kink: no cascade
+            return False
+        return q["min_angle_deg"] < self.min_angle_deg or q["min_area_ratio"] < self.min_area_ratio
+
+    def _kinds(self, domain: Domain) -> dict[str, Any]:
+        from femseg.motion import Fixed, Prescribed, Sliding
+
+        g = self.geometry
+        beta = g.hopper.beta
+        walls = {"vertical_wall": Sliding((0.0, 0.0), (0.0, 1.0)),
+                 "inclined_wall": Sliding((g.x1, 0.0), (-math.cos(beta), math.sin(beta))),
+                 "symmetry": Sliding((g.half_width, 0.0), (0.0, 1.0)),
+                 "outlet": Fixed(), "free_surface": Prescribed(), "layer_bottom": Prescribed()}
+        names = set(domain.boundaries) | set(domain.interfaces)
+        return {k: v for k, v in walls.items() if k in names}
+
+    def _move(self, domain: Domain, t_old: float, t_new: float) -> np.ndarray:
+        """Node positions at ``t_new``: surface and interface with the V, the rest harmonic."""
+        from femseg.motion import MeshMotion
+
+        start = time.perf_counter()
+        if self._motion is None or self._motion.domain is not domain:
+            self._motion = MeshMotion(domain, self._kinds(domain))
+        g = self.geometry
+        z_old = self._low_point(domain)
+        z_new = float(g.z_c(t_new))
+        self._t_new = t_new
+        if any(abs(t_new - t) <= 1e-12 * max(1.0, t) for t in self._forced):
+            self._pending_remesh = True
+        positions = self._motion.solve(self._prescribed(z_old, z_new))
+        self.timers["motion"] += time.perf_counter() - start
+        return positions
+
+    def _low_point(self, domain: Domain) -> float:
+        """z_c through the free-surface nodes of the current mesh (collective)."""
+        g = self.geometry
+        x = domain.mesh.geometry.x
+        facets = domain.facets("free_surface")
+        nodes = dmesh.entities_to_geometry(domain.mesh, 1, facets).ravel() if facets.size \
+            else np.empty(0, dtype=np.int32)
+        local = np.array([np.sum(x[nodes, 1] + (x[nodes, 0] - g.half_width) * g.tan_eta),
+                          nodes.size], dtype=float)
+        total = np.zeros(2)
+        domain.comm.Allreduce(local, total, op=MPI.SUM)
+        return float(total[0] / total[1])
+
+    def _prescribed(self, z_old: float, z_new: float) -> Callable[[np.ndarray], np.ndarray]:
+        """Positions of surface and interface nodes at the new low point (same fraction xi)."""
+        g = self.geometry
+        W2, drop = g.half_width, g.interface_drop
+        gap = self.mesh_options["kink_gap"]
+        tol = 1e-9 * g.hopper.W
+
+        def move(x: np.ndarray) -> np.ndarray:
+            X, Z = x[0], x[1]
+            s, c = g.normal
+            interface = (X - W2) * s + (Z - z_old) * c < -0.5 * g.delta
+            line_old = np.where(interface, z_old - drop, z_old)
+            line_new = np.where(interface, z_new - drop, z_new)
+            xl_old, xl_new = g.wall_x(line_old), g.wall_x(line_new)
+            xi = (X - xl_old) / (W2 - xl_old)
+            xn = xl_new + xi * (W2 - xl_new)
+            zn = line_new + (W2 - xn) * g.tan_eta
+            wall = _on_wall(g, X, Z, tol)
+            corner = g.corner(z_new)
+            end = interface_wall_node(g, z_new, gap, closed=False)
+            xn = np.where(wall, np.where(interface, end[0], corner[0]), xn)
+            zn = np.where(wall, np.where(interface, end[1], corner[1]), zn)
+            return np.vstack([xn, zn])
+
+        return move
+
+    def _system(self, domain: Domain, ale) -> SpeciesSystem:
+        kin, q = self.kinematics, self.quadrature_degree
+        terms = TransportTerms(
+            velocity=kin.velocity, shear_rate=kin.shear_rate, normal=kin.normal,
+            diffusivity=kin.diffusivity, diffusion=kin.diffusion,
+            layer_indicator=kin.layer_indicator, mesh_velocity=ale.velocity,
+            dx=domain.dx(degree=q), ds=domain.ds(degree=q),
+            outflow=domain.boundary_ids("outlet"), supg=self.supg, supg_time_term=False)
+        V = fem.functionspace(domain.mesh, ("Lagrange", 1))
+        return SpeciesSystem(V, terms, segregation=self.model.segregation, scheme=self.scheme,
+                             dt=fem.Constant(domain.mesh, 0.01), picard=self.picard,
+                             quadrature_degree=q, prefix="hopper", split=True, closure=self.closure,
+                             precondition_with_base=True, petsc_options=self.petsc_options)
+
+    # -- state ----------------------------------------------------------------------------------
+    @property
+    def domain(self) -> Domain:
+        """The current material domain."""
+        return self.problem.domain
+
+    @property
+    def system(self) -> SpeciesSystem:
+        """The current species system."""
+        return self.problem.system
+
+    def mixed_state(self) -> np.ndarray:
+        """c_i = f_i everywhere."""
+        return np.tile(self.model.fractions, (self.system.n_local, 1))
+
+    def state_from(self, fn: Callable[[np.ndarray], np.ndarray]) -> np.ndarray:
+        """State from ``fn(x) -> (npoints, n)`` fractions at points ``(npoints, 2)`` (m),
+        clipped at 0 and normalised to sum 1."""
+        X = self.system.V.tabulate_dof_coordinates()[:, :2]
+        C = np.clip(np.asarray(fn(X), dtype=float), 0.0, None)
+        if C.shape != (X.shape[0], self.model.n):
+            raise FemsegError("initial", f"the state has shape {C.shape}",
+                              f"({X.shape[0]}, {self.model.n}) (points, species)")
+        total = C.sum(axis=1, keepdims=True)
+        if np.any(total <= 0.0):
+            raise FemsegError("initial", "some points have no material", "sum_i c_i > 0")
+        return C / total
+
+    def start(self, C0: np.ndarray) -> None:
+        """Set the initial state and open the volume ledger."""
+        self.system.set_state(C0)
+        self.problem.start_ledger()
+
+    def mean_value(self, C: np.ndarray | None = None) -> np.ndarray:
+        """a_bar = sum_i c_i a_i (units of the species values) at the P1 dofs."""
+        C = self.system.C_old if C is None else C
+        return (C @ self.model.values) / C.sum(axis=1)
+
+    def mean_function(self) -> fem.Function:
+        """a_bar as a P1 Function on the current mesh."""
+        f = fem.Function(self.system.V, name="abar")
+        f.x.array[:] = self.mean_value()
+        return f
+
+    def area(self) -> float:
+        """Area of the current mesh (collective)."""
+        one = fem.Constant(self.domain.mesh, 1.0)
+        return self.comm.allreduce(fem.assemble_scalar(fem.form(one * self.domain.dx(degree=1))),
+                                   op=MPI.SUM)
+
+    def stepper(self, dt: float, *, checkpoint=None, state_getter=None,
+                state_setter=None) -> TimeStepper:
+        """A fixed-step driver of the problem."""
+        return TimeStepper(self.problem, StepControl(scheme=self.scheme, dt=dt),
+                           checkpoint=checkpoint, state_getter=state_getter,
+                           state_setter=state_setter)
+
+    # -- observables ----------------------------------------------------------------------------
+    def width_profile(self, height: float, n: int) -> tuple[np.ndarray, np.ndarray]:
+        """a_bar across the (half) width at ``height`` (m): ``(x, values)``, NaN above the surface."""
+        g = self.geometry
+        x_w = float(g.hopper.left_wall(height))
+        x = np.linspace(x_w, g.half_width, n)
+        eps = 1e-9 * g.hopper.W
+        pts = np.column_stack([np.clip(x, x_w + eps, g.half_width - eps), np.full(n, height)])
+        return x, _evaluate(self.mean_function(), pts)
+
+    def layer_map(self, n_x: int, n_z: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """a_bar on the layer in (x~, z~) (fig. 5.4): x~ from the wall to the centre line along
+        lines parallel to the surface, z~ = 1 + z'/delta from the layer bottom (0) to the surface."""
+        g = self.geometry
+        z_c = self._low_point(self.domain)
+        eps = 1e-7
+        xt = np.linspace(eps, 1.0 - eps, n_x)
+        zt = np.linspace(eps, 1.0 - eps, n_z)
+        XT, ZT = np.meshgrid(xt, zt)
+        line = z_c + (ZT - 1.0) * g.interface_drop
+        x_l = g.wall_x(line)
+        x = x_l + XT * (g.half_width - x_l)
+        z = line + (g.half_width - x) * g.tan_eta
+        values = _evaluate(self.mean_function(), np.column_stack([x.ravel(), z.ravel()]))
+        return xt, zt, values.reshape(XT.shape)
+
+    def outlet_composition(self, fluxes: np.ndarray) -> np.ndarray:
+        """Volume fractions of a discharged increment of species volumes."""
+        total = np.sum(fluxes)
+        return fluxes / total if total > 0 else np.full(self.model.n, np.nan)
+
+    def gather_triangles(self) -> tuple[np.ndarray, np.ndarray] | tuple[None, None]:
+        """Owned cells' vertex coordinates ``(n, 3, 2)`` and a_bar ``(n, 3)`` on rank 0."""
+        msh = self.domain.mesh
+        n_owned = msh.topology.index_map(2).size_local
+        nodes = msh.geometry.dofmaps[0][:n_owned]
+        dofs = self.system.V.dofmap.list[:n_owned]
+        xy = msh.geometry.x[nodes, :2]
+        vals = self.mean_value()[dofs]
+        xy, vals = self.comm.gather(xy, root=0), self.comm.gather(vals, root=0)
+        if self.comm.rank != 0:
+            return None, None
+        return np.concatenate(xy), np.concatenate(vals)
+
+    def node_state(self) -> dict[str, np.ndarray] | None:
+        """Owned P1 dof coordinates (mm) and concentrations on rank 0 (a state file's content)."""
+        V = self.system.V
+        n_owned = V.dofmap.index_map.size_local
+        xz = V.tabulate_dof_coordinates()[:n_owned, :2] / MM
+        C = self.system.C_old[:n_owned]
+        xz, C = self.comm.gather(xz, root=0), self.comm.gather(C, root=0)
+        if self.comm.rank != 0:
+            return None
+        return {"x_mm": np.concatenate(xz)[:, 0], "z_mm": np.concatenate(xz)[:, 1],
+                "C": np.concatenate(C), "values": self.model.values}
+
+
+class _TimedKinematics:
+    """The kinematics provider as MovingProblem sees it, timing its updates."""
+
+    def __init__(self, kinematics: DischargeKinematics, timers: dict[str, float]) -> None:
+        self._k, self._timers = kinematics, timers
+
+    def update(self, t: float, domain: Domain) -> None:
+        start = time.perf_counter()
+        self._k.update(t, domain)
+        self._timers["kinematics"] += time.perf_counter() - start
+
+
+class _TimedProblem:
+    """Delegates to a MovingProblem and times its prepare/accept (mesh motion, remeshing)."""
+
+    def __init__(self, problem: MovingProblem, timers: dict[str, float]) -> None:
+        self._p, self._timers = problem, timers
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._p, name)
+
+    @property
+    def system(self) -> SpeciesSystem:
+        return self._p.system
+
+    @property
+    def restarted(self) -> bool:
+        return self._p.restarted
+
+    def prepare(self, t: float, h: float, scheme: str) -> None:
+        start = time.perf_counter()
+        self._p.prepare(t, h, scheme)
+        self._timers["prepare"] += time.perf_counter() - start
+
+    def accept(self, t_new: float, *, final: bool = True) -> None:
+        start = time.perf_counter()
+        self._p.accept(t_new, final=final)
+        self._timers["accept"] += time.perf_counter() - start
+
+
+# -- initial state from a file ------------------------------------------------------------------------
+def state_file_function(path: str | Path, n: int) -> Callable[[np.ndarray], np.ndarray]:
+    """Interpolant of a state file (``x_mm``, ``z_mm``, ``C``): linear inside, nearest outside."""
+    from scipy.interpolate import LinearNDInterpolator, NearestNDInterpolator
+
+    try:
+        with np.load(Path(path)) as data:
+            pts = np.column_stack([data["x_mm"], data["z_mm"]]) * MM
+            C = np.asarray(data["C"], dtype=float)
+    except (OSError, KeyError, ValueError) as err:
+        raise FemsegError("initial.file", f"cannot read a state from {str(path)!r}: {err}",
+                          "a fields/state_*.npz file of a femseg run") from None
+    if C.ndim != 2 or C.shape[1] != n or C.shape[0] != pts.shape[0]:
+        raise FemsegError("initial.file", f"the state holds {C.shape} values",
+                          f"(points, {n} species)")
+    linear, nearest = LinearNDInterpolator(pts, C), NearestNDInterpolator(pts, C)
+
+    def fn(x: np.ndarray) -> np.ndarray:
+        out = linear(x)
+        miss = np.isnan(out).any(axis=1)
+        out[miss] = nearest(x[miss])
+        return out
+
+    return fn
+
+
+# -- the scene ------------------------------------------------------------------------------------
+def _label(t: float) -> str:
+    return f"{t:g}"
+
+
+def _map_figure(run: HopperDischarge, out: OutputDir, t: float) -> None:
+    """a_bar over the whole hopper (the left half reflected), fig. 5.2 middle row."""
+    from matplotlib.tri import Triangulation
+
+    xy, vals = run.gather_triangles()
+    fig = new_figure(figsize=(3.6, 6.0))
+    if run.comm.rank == 0:
+        W = run.geometry.hopper.W
+        pts = np.concatenate([xy, np.stack([W - xy[..., 0], xy[..., 1]], axis=-1)])
+        v = np.concatenate([vals, vals]).ravel()
+        tri = Triangulation(pts[..., 0].ravel() / MM, pts[..., 1].ravel() / MM,
+                            np.arange(pts.shape[0] * 3).reshape(-1, 3))
+        ax = fig.add_subplot()
+        art = ax.tripcolor(tri, v, shading="gouraud", cmap="viridis")
+        fig.colorbar(art, ax=ax, label=f"mean size ({run.model.units})")
+        ax.set_aspect("equal")
+        ax.set_xlabel("x (mm)")
+        ax.set_ylabel("z (mm)")
+        ax.set_title(f"t = {t:g} s")
+    out.save_figure(f"maps/abar_t{_label(t)}.png", fig)
+
+
+def _save_npz(out: OutputDir, name: str, arrays: dict[str, np.ndarray] | None) -> None:
+    if out.comm.rank == 0 and arrays is not None:
+        buffer = io.BytesIO()
+        np.savez(buffer, **arrays)
+        target = out.file(name)
+        target.parent.mkdir(parents=True, exist_ok=True)
+        atomic_write_bytes(target, buffer.getvalue())
+    out.comm.barrier()
+
+
+def discharge_profile(history: list[dict[str, Any]], values: np.ndarray, initial: np.ndarray
+                      ) -> dict[str, np.ndarray]:
+    """a_d/a_t against V_d/V_t from the cumulative discharged volumes of every step (fig. 5.7).
+
+    ``a_d`` of a step is the flux-weighted mean of what left through the outlet in it, ``a_t``
+    the volume mean of the initial state; ``V_d/V_t`` is taken at the step's midpoint.
+    """
+    t = np.array([0.0] + [h["t"] for h in history])
+    cum = np.vstack([np.zeros_like(initial)] + [np.asarray(h["outflow"]) for h in history])
+    inc = np.diff(cum, axis=0)
+    V_t = float(initial.sum())
+    a_t = float(initial @ values) / V_t
+    with np.errstate(invalid="ignore", divide="ignore"):
+        a_d = (inc @ values) / inc.sum(axis=1)
+    fraction = 0.5 * (cum[1:].sum(axis=1) + cum[:-1].sum(axis=1)) / V_t
+    return {"t": t[1:], "fraction": fraction, "fraction_end": cum[1:].sum(axis=1) / V_t,
+            "a_d": a_d, "ratio": a_d / a_t, "a_t": np.array(a_t), "increments": inc}
+
+
+def discharged_psd(profile: dict[str, np.ndarray], fraction: float) -> tuple[float, np.ndarray]:
+    """Composition of the discharge at ``V_d/V_t = fraction`` (the step containing it; 1 and
+    anything beyond the run's end: the last step). Returns ``(fraction of that step, fractions)``."""
+    ends = profile["fraction_end"]
+    k = min(int(np.searchsorted(ends, fraction, side="left")), ends.size - 1)
+    inc = profile["increments"][k]
+    return float(profile["fraction"][k]), inc / inc.sum()
+
+
+def run(config: Mapping[str, Any], out: OutputDir, *, comm: MPI.Comm, quiet: bool = False,
+        resume: bool = False) -> dict[str, Any]:
+    """Run the hopper discharge scene and write its outputs into ``out`` (module docstring).
+
+    Args:
+        config: validated ``hopper`` parameters (or a raw table, validated here).
+        out: the run's output directory.
+        comm: communicator of the run.
+        quiet: no progress bar.
+        resume: continue from the newest checkpoint in ``out/checkpoint``.
+
+    Returns:
+        The summary dictionary (also written to ``summary.json``).
+    """
+    from femseg.scenes.base import SceneRun
+
+    p = config if isinstance(config, Params) else validate(config, SCHEMA)
+    nm, rn, init = p.numerics, p.run, p.initial
+    start = time.perf_counter()
+    with SceneRun("hopper", p, out, comm=comm, quiet=quiet, resume=resume) as srun:
+        if srun.finished:
+            return srun.data
+        model = build_model(p)
+        if init.state == "file" and init.file is None:
+            raise FemsegError("initial.file", "required for state = file", "a path")
+        sim = HopperDischarge(
+            model, h_layer=nm.h_layer * MM, h_bulk=nm.h_bulk * MM, grading=nm.grading,
+            h_kinematics=nm.h_kinematics * MM, scheme=nm.scheme, supg=nm.supg,
+            picard=PicardOptions(tol=nm.picard_tol, max_iterations=nm.picard_max,
+                                 sweeps=nm.picard_sweeps or None),
+            quadrature_degree=nm.quadrature_degree, min_angle_deg=nm.min_angle,
+            min_area_ratio=nm.min_area_ratio, restore_volume=nm.restore_volume, comm=comm)
+        g = model.geometry
+        C0 = sim.mixed_state() if init.state == "mixed" else \
+            sim.state_from(state_file_function(init.file, model.n))
+        sim.start(C0)
+        t_end = sim.t_end if rn.t_end is None else min(rn.t_end, sim.t_end)
+        if rn.t_end is None:
+            srun.applied_default("run.t_end", t_end, how="layer bottom one h_layer above the "
+                                 "outlet (as far as the geometry allows)")
+        maps = sorted({t for t in rn.times if t <= t_end})
+        layers = sorted({t for t in rn.layer_times if t <= t_end})
+        outputs = sorted(set(maps) | set(layers))
+        srun.start(
+            groups=model.groups,
+            species={"n": model.n, "values": model.values, "units": model.units,
+                     "fractions": model.fractions},
+            mesh={"cells": sim.domain.num_cells, "h_layer_mm": nm.h_layer,
+                  "h_bulk_mm": sim.mesh_options["h_bulk"] / MM},
+            geometry_end={"t_end_s": t_end, "t_layer_at_outlet_s": g.t_end,
+                          "t_empty_s": g.t_empty, "events_s": sim.events})
+        state: dict[str, Any] = {"history": [], "outputs": {}, "sum_drift": 0.0,
+                                 "c_min": 1.0, "c_max": 0.0, "exchange": [], "descent": []}
+
+        def on_step(stepper: TimeStepper) -> None:
+            ledger = sim.problem.ledger
+            state["history"].append({"t": stepper.t,
+                                     "outflow": ledger.outflow["outlet"].tolist()})
+            C = sim.system.C_old
+            lo, hi = sim.system.bounds(C)
+            state.update(sum_drift=max(state["sum_drift"], sim.system.sum_drift(C)),
+                         c_min=min(state["c_min"], lo), c_max=max(state["c_max"], hi))
+            bar.update(t=f"{stepper.t:.3f}")
+
+        def on_output(k: int, t: float, stepper: TimeStepper) -> None:
+            label = _label(t)
+            record: dict[str, Any] = {}
+            z_mesh = sim._low_point(sim.domain)
+            area = sim.area()
+            state["descent"].append({"t": t, "z_c_mesh": z_mesh, "z_c": float(g.z_c(t)),
+                                     "area_mesh": area, "area": float(g.area(g.z_c(t)))})
+            sim.kinematics.set_surface(float(g.z_c(t)))
+            state["exchange"].append({"t": t, "identity": sim.kinematics.layer_flux().identity})
+            if t in maps:
+                columns, header = [], []
+                for height in rn.heights:
+                    if height * MM < float(g.z_c(t)):
+                        x, vals = sim.width_profile(height * MM, rn.line_points)
+                        columns += [x / MM, vals]
+                        header += [f"x_mm_{height:g}", f"abar_{height:g}"]
+                if p.outputs.profiles and columns:
+                    out.write_csv(f"profiles/width_t{label}.csv", header, np.column_stack(columns))
+                if p.outputs.figures:
+                    _map_figure(sim, out, t)
+                _save_npz(out, f"fields/state_t{label}.npz", sim.node_state())
+                if p.outputs.fields:
+                    with FieldWriter(comm, out.file(f"fields/abar_t{label}.bp"),
+                                     [sim.mean_function()], moving_mesh=False) as writer:
+                        writer.write(t)
+            if t in layers:
+                xt, zt, vals = sim.layer_map(81, 21)
+                record["layer_bottom"] = {"x": xt.tolist(), "abar": vals[0].tolist()}
+                if p.outputs.profiles:
+                    out.write_csv(f"layer/layer_t{label}.csv", ["x_tilde"] +
+                                  [f"abar_z{z:.3f}" for z in zt], np.column_stack([xt, vals.T]))
+                if p.outputs.figures:
+                    fig = new_figure(figsize=(6.0, 4.0))
+                    if comm.rank == 0:
+                        ax1, ax2 = fig.subplots(2, 1, sharex=True)
+                        art = ax1.pcolormesh(xt, zt, vals, shading="auto", cmap="viridis")
+                        fig.colorbar(art, ax=[ax1, ax2], label=f"mean size ({model.units})")
+                        ax1.set_ylabel("z~")
+                        ax2.plot(xt, vals[0])
+                        ax2.set_xlabel("x~")
+                        ax2.set_ylabel("mean size at z~ = 0")
+                    out.save_figure(f"layer/layer_t{label}.png", fig)
+            state["outputs"][label] = record
+            srun.flush(progress={"t": t, **stepper.counters})
+
+        def get_state():
+            return {}, state
+
+        def set_state(arrays, meta):
+            state.clear()
+            state.update(meta)
+
+        timed = _TimedProblem(sim.problem, sim.timers)
+        stepper = TimeStepper(timed, StepControl(scheme=nm.scheme, dt=nm.dt),
+                              checkpoint=srun.checkpoint_policy(every=rn.checkpoint_every),
+                              state_getter=get_state, state_setter=set_state)
+        bar = srun.progress(max(1, math.ceil(t_end / nm.dt)), label="hopper")
+        stats = stepper.run(t_end, outputs=outputs, on_output=on_output, on_step=on_step,
+                            resume=resume, stops=sim.stops)
+        ledger = sim.problem.ledger
+        in_hopper = sim.problem.volumes()
+        budget = ledger.relative_error(in_hopper)
+        profile = discharge_profile(state["history"], model.values, ledger.initial)
+        psds = {}
+        for f in rn.fractions:
+            reached, comp = discharged_psd(profile, f)
+            density = comp if model.class_widths is None else comp / model.class_widths
+            psds[f"{f:g}"] = {"fraction": reached, "fractions": comp.tolist(),
+                              "pdf": density.tolist()}
+        if p.outputs.profiles:
+            out.write_csv("discharge.csv", ["t_s", "V_d_over_V_t", "a_d", "a_d_over_a_t"],
+                          np.column_stack([profile["t"], profile["fraction"], profile["a_d"],
+                                           profile["ratio"]]))
+            out.write_csv("psd.csv", ["value"] + [f"pdf_{k}" for k in psds],
+                          np.column_stack([model.values] + [v["pdf"] for v in psds.values()]))
+        if p.outputs.figures:
+            fig = new_figure(figsize=(8.0, 3.4))
+            if comm.rank == 0:
+                ax1, ax2 = fig.subplots(1, 2)
+                ax1.plot(profile["fraction"], profile["ratio"])
+                ax1.axhline(1.0, color="k", lw=0.5)
+                ax1.set_xlabel("V_d/V_t")
+                ax1.set_ylabel("a_d/a_t")
+                for v in psds.values():
+                    ax2.plot(model.values, v["pdf"], label=f"V_d/V_t = {v['fraction']:.2f}")
+                ax2.set_xlabel(f"size ({model.units})")
+                ax2.set_ylabel("discharged pdf")
+                ax2.legend(fontsize=7)
+            out.save_figure("discharge.png", fig)
+        remeshes = ledger.remeshes
+        worst_budget = float(np.max(budget))
+        srun.check_bounds(state["c_min"], state["c_max"])
+        srun.check_sum(state["sum_drift"], tol=1e-3,
+                       hint="smaller dt or numerics.picard_sweeps = 0 (iterate to convergence)")
+        srun.check("budget", ok=worst_budget <= 1e-6, value=worst_budget, limit=1e-6,
+                   hint="a tighter linear solver tolerance, or numerics.restore_volume = true")
+        srun.complete(
+            run_time_s=time.perf_counter() - start,
+            time={"t_end": stats["t"], "V_d_over_V_t": float(profile["fraction_end"][-1])
+                  if profile["fraction_end"].size else 0.0},
+            solver={"scheme": nm.scheme, "dt": nm.dt, **stats},
+            budget={"initial": ledger.initial, "in_hopper": in_hopper,
+                    "discharged": ledger.outflow["outlet"],
+                    "transfer_defect": ledger.transfer_defect, "relative_error": budget,
+                    "worst": worst_budget},
+            remesh={"count": len(remeshes), "reports": remeshes},
+            discharge={"a_t": float(profile["a_t"]), "V_d_over_V_t": profile["fraction"],
+                       "a_d_over_a_t": profile["ratio"],
+                       "max_deviation": float(np.nanmax(np.abs(profile["ratio"] - 1.0)))
+                       if profile["ratio"].size else 0.0},
+            psd=psds,
+            exchange_identity=state["exchange"],
+            descent=state["descent"],
+            concentration={"min": state["c_min"], "max": state["c_max"]},
+            sum_drift=state["sum_drift"],
+            outputs_written=state["outputs"],
+            timing={k: v for k, v in sim.timers.items()},
+        )
+    return srun.data

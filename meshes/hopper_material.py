@@ -12,7 +12,8 @@ Boundaries: ``free_surface``, ``vertical_wall`` and ``inclined_wall`` (the wall 
 ``(0, H_c)`` is a mesh node whenever it lies on the material's boundary), ``outlet`` (``z = 0``,
 ``(W - W_o)/2 <= x <= W/2``), ``symmetry`` (``x = W/2``); interface ``layer_bottom``. Sizes:
 ``h_layer`` in the layer, growing linearly from the layer bottom to ``h_bulk`` over
-``grading * h_bulk``. Every boundary piece is a straight segment, so a mesh moved with sliding
+``grading * h_bulk``, and ``h_centre`` in a band along the symmetry line (where the large
+particles collected at the V's low point descend to the outlet). Every boundary piece is a straight segment, so a mesh moved with sliding
 walls (:mod:`femseg.motion`) keeps the exact polygon. The same builder rebuilds the mesh when the
 discharge remeshes (``generation`` counts the rebuilds).
 
@@ -133,7 +134,8 @@ def material_outline(geometry: DischargeGeometry, z_c: float, *, kink_gap: float
 
 
 def build_material_domain(geometry: DischargeGeometry, z_c: float, *, h_layer: float,
-                          h_bulk: float, grading: float = 3.0, kink_gap: float | None = None,
+                          h_bulk: float, grading: float = 3.0, h_centre: float | None = None,
+                          centre_width: float | None = None, kink_gap: float | None = None,
                           snap: float | None = None,
                           comm: MPI.Comm = MPI.COMM_WORLD, generation: int = 0) -> Domain:
     """Mesh of the material region at low point ``z_c`` (see the module docstring).
@@ -144,7 +146,11 @@ def build_material_domain(geometry: DischargeGeometry, z_c: float, *, h_layer: f
         h_layer: cell size in the layer (m), at most ``delta/2``.
         h_bulk: cell size in the bulk far from the layer (m), ``>= h_layer``.
         grading: the size grows from ``h_layer`` to ``h_bulk`` over ``grading * h_bulk`` below
-            the layer bottom.
+            the layer bottom (and from ``h_centre`` beside the centre band).
+        h_centre: cell size within ``centre_width`` of the symmetry line (m, default
+            ``h_layer``): the band below the V's low point where the segregated material
+            descends to the outlet.
+        centre_width: half-width of that band (m, default ``delta``).
         kink_gap: window of the layer bottom's wall end around the kink (m, default
             ``h_layer/4``; module docstring).
         snap: distance below which the surface's corner is merged with the wall kink (m).
@@ -162,6 +168,10 @@ def build_material_domain(geometry: DischargeGeometry, z_c: float, *, h_layer: f
     require_range("h_layer", h_layer, 0.0, 0.5 * g.delta, lo_open=True, units="m")
     require_range("h_bulk", h_bulk, h_layer, 0.5 * g.half_width, units="m")
     require_positive("grading", grading)
+    h_centre = h_layer if h_centre is None else h_centre
+    centre_width = g.delta if centre_width is None else centre_width
+    require_range("h_centre", h_centre, 0.0, h_bulk, lo_open=True, units="m")
+    require_range("centre_width", centre_width, 0.0, g.half_width, units="m")
     kink_gap = 0.25 * h_layer if kink_gap is None else kink_gap
     require_range("kink_gap", kink_gap, 0.0, h_layer, units="m")
     outline = material_outline(g, z_c, kink_gap=kink_gap, snap=snap)
@@ -219,8 +229,17 @@ def build_material_domain(geometry: DischargeGeometry, z_c: float, *, h_layer: f
         field.setNumber(fine, "VOut", 1e22)
         field.setNumbers(fine, "SurfacesList", [layer])
         field.setNumber(fine, "IncludeBoundary", 1)
+        centre = field.add("Distance")
+        field.setNumbers(centre, "CurvesList", lines["symmetry_bulk"])
+        field.setNumber(centre, "Sampling", 200)
+        band = field.add("Threshold")
+        field.setNumber(band, "InField", centre)
+        field.setNumber(band, "SizeMin", h_centre)
+        field.setNumber(band, "SizeMax", h_bulk)
+        field.setNumber(band, "DistMin", centre_width)
+        field.setNumber(band, "DistMax", centre_width + grading * h_bulk)
         both = field.add("Min")
-        field.setNumbers(both, "FieldsList", [ramp, fine])
+        field.setNumbers(both, "FieldsList", [ramp, fine, band])
         field.setAsBackgroundMesh(both)
         gmsh.model.mesh.generate(2)
 
@@ -228,6 +247,8 @@ def build_material_domain(geometry: DischargeGeometry, z_c: float, *, h_layer: f
     return gmsh_domain(build, comm=comm, model_name="femseg_hopper_material", options=options,
                        geometry=g, attrs={"z_c": float(z_c), "h_layer": float(h_layer),
                                           "h_bulk": float(h_bulk), "grading": float(grading),
+                                          "h_centre": float(h_centre),
+                                          "centre_width": float(centre_width),
                                           "kink_gap": float(kink_gap)},
                        generation=generation)
 

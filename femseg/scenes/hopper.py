@@ -135,6 +135,10 @@ SCHEMA = Section(
               doc="cell size in the bulk"),
         Field("grading", float, default=3.0, lo=0.0, lo_open=True,
               doc="size ramp below the layer, in units of h_bulk"),
+        Field("h_centre", float, required=False, units="mm", lo=0.0, lo_open=True,
+              doc="cell size along the centre line (default h_layer)"),
+        Field("centre_width", float, required=False, units="mm", lo=0.0,
+              doc="half-width of the refined centre band (default delta/2)"),
         Field("h_kinematics", float, default=5.0, units="mm", lo=0.0, lo_open=True,
               doc="mesh size of the bulk-velocity solve (eq. 5.4)"),
         Field("scheme", str, default="cn", choices=("cn", "euler")),
@@ -313,7 +317,8 @@ class HopperDischarge:
 
     Args:
         model: the dimensional model.
-        h_layer, h_bulk, grading: mesh sizes (m) of :func:`build_material_domain`.
+        h_layer, h_bulk, grading, h_centre, centre_width: mesh sizes (m) of
+            :func:`build_material_domain` (``centre_width`` default ``delta/2``).
         h_kinematics: mesh size (m) of the bulk-velocity solve.
         scheme: ``"cn"`` or ``"euler"``.
         supg: ``"bulk"`` or ``"off"``.
@@ -335,7 +340,9 @@ class HopperDischarge:
     """
 
     def __init__(self, model: DischargeModel, *, h_layer: float, h_bulk: float,
-                 grading: float = 3.0, h_kinematics: float = 5e-3, scheme: str = "cn",
+                 grading: float = 3.0, h_centre: float | None = None,
+                 centre_width: float | None = None, h_kinematics: float = 5e-3,
+                 scheme: str = "cn",
                  supg: str = "bulk", picard: PicardOptions | None = None,
                  quadrature_degree: int = 2, min_angle_deg: float = 18.0,
                  min_area_ratio: float = 0.35, restore_volume: bool = True,
@@ -349,14 +356,20 @@ class HopperDischarge:
             raise FemsegError("numerics.h_layer", f"got {h_layer / MM:g} mm",
                               f"(0, delta/2 = {0.5 * g.delta / MM:.4g}] mm")
         self.model, self.geometry, self.comm = model, g, comm
-        self.mesh_options = {"h_layer": float(h_layer), "h_bulk": float(max(h_bulk, h_layer)),
-                             "grading": float(grading), "kink_gap": 0.25 * float(h_layer)}
+        h_bulk = float(max(h_bulk, h_layer))
+        self.mesh_options = {
+            "h_layer": float(h_layer), "h_bulk": h_bulk, "grading": float(grading),
+            "h_centre": min(float(h_layer if h_centre is None else h_centre), h_bulk),
+            "centre_width": float(0.5 * g.delta if centre_width is None else centre_width),
+            "kink_gap": 0.25 * float(h_layer)}
         self.scheme, self.supg = scheme, supg
         self.picard = PicardOptions(sweeps=1) if picard is None else picard
         self.quadrature_degree = quadrature_degree
         self.closure = closure
         self.min_angle_deg, self.min_area_ratio = float(min_angle_deg), float(min_area_ratio)
-        self.petsc_options = petsc_options
+        # GMRES on the true (right-preconditioned) residual: the ILU blocks differ between
+        # partitions, so a preconditioned-residual test would let the ranks' results drift apart
+        self.petsc_options = {"ksp_pc_side": "right", **(petsc_options or {})}
         self.timers = {"motion": 0.0, "kinematics": 0.0, "prepare": 0.0, "accept": 0.0,
                        "remesh_build": 0.0, "bulk_solve": 0.0}
         start = time.perf_counter()
@@ -380,27 +393,31 @@ class HopperDischarge:
 
     # -- geometry events ----------------------------------------------------------------------
     def _events(self, extra: tuple[float, ...]) -> list[float]:
-        """Times of forced remeshes: the interface's kink window, the switch, ``extra``."""
+        """Times of forced remeshes: the interface's kink window, the switch, ``extra``.
+
+        The surface's corner reaches the kink at the switch; the step before ends
+        ``5e-12 max(1, t)`` s earlier, where the corner is merged with the kink in a remesh.
+        The next step straddles the switch by that much (its descent rate is then the secant
+        to a relative 1e-11; the merge changes the material area by a relative 1e-10, which the
+        volume ledger books as a transfer defect). No step of that length is taken: the
+        driver's extrapolated Picard guess divides by the previous step.
+        """
         g = self.geometry
         times = [float(t) for t in extra]
         z_hi = kink_window(g, self.mesh_options["kink_gap"])[1]
         if z_hi < g.z_c0:
             times.append(g.time_of(z_hi))
         self.switch = g.t_switch
-        self.switch_remesh = self.switch - 1e-9 * max(1.0, self.switch)
-        corner_window = g.z_switch + self.mesh_options["h_layer"]
-        if corner_window < g.z_c0:
-            times.append(g.time_of(corner_window))
+        self.switch_remesh = self.switch - 5e-12 * max(1.0, self.switch)
         if self.switch_remesh > 0.0:
             times.append(self.switch_remesh)
-        self._quiet_window = (g.time_of(max(corner_window, g.z_switch)), self.switch_remesh)
         self._forced = set(times)
         return sorted(times)
 
     @property
     def stops(self) -> list[float]:
-        """Times every step sequence must hit: the events and the switch itself."""
-        return sorted(set(self.events) | {self.switch})
+        """Times every step sequence must hit (the events)."""
+        return list(self.events)
 
     @property
     def t_end(self) -> float:
@@ -410,10 +427,18 @@ class HopperDischarge:
 
     # -- building blocks ----------------------------------------------------------------------
     def build(self, recipe: Mapping[str, Any], generation: int) -> Domain:
-        """The material domain of a recipe ``{"z_c": ...}`` (deterministic: resumes rebuild it)."""
+        """The material domain of a recipe ``{"z_c": ...}`` (deterministic: resumes rebuild it).
+
+        The cell areas as built are the reference of the quality test (recorded here, so a
+        resumed run, whose nodes are then moved to the checkpoint's positions, remeshes when
+        the uninterrupted one does).
+        """
+        from femseg.motion import record_reference
+
         start = time.perf_counter()
         domain = build_material_domain(self.geometry, float(recipe["z_c"]), comm=self.comm,
                                        generation=generation, **self.mesh_options)
+        record_reference(domain)
         self.timers["remesh_build"] += time.perf_counter() - start
         return domain
 
@@ -429,10 +454,6 @@ class HopperDischarge:
         q = quality(domain, reference=None if self._motion is None else self._motion.reference)
         if q["inverted"]:
             return True
-        t = self._t_new
-        lo, hi = self._quiet_window
-        if lo < t < hi:  # the corner's last vertical edge shrinks to the kink: no cascade
-            return False
         return q["min_angle_deg"] < self.min_angle_deg or q["min_area_ratio"] < self.min_area_ratio
 
     def _kinds(self, domain: Domain) -> dict[str, Any]:
@@ -789,6 +810,8 @@ def run(config: Mapping[str, Any], out: OutputDir, *, comm: MPI.Comm, quiet: boo
             raise FemsegError("initial.file", "required for state = file", "a path")
         sim = HopperDischarge(
             model, h_layer=nm.h_layer * MM, h_bulk=nm.h_bulk * MM, grading=nm.grading,
+            h_centre=None if nm.h_centre is None else nm.h_centre * MM,
+            centre_width=None if nm.centre_width is None else nm.centre_width * MM,
             h_kinematics=nm.h_kinematics * MM, scheme=nm.scheme, supg=nm.supg,
             picard=PicardOptions(tol=nm.picard_tol, max_iterations=nm.picard_max,
                                  sweeps=nm.picard_sweeps or None),

@@ -1,0 +1,86 @@
+"""Hopper discharge scene on a small hopper: no false segregation, budgets, the seed's pattern."""
+
+import dolfinx_solver  # noqa: F401  (must precede dolfinx / petsc4py)
+
+import copy
+
+import numpy as np
+import pytest
+from mpi4py import MPI
+
+from femseg.errors import FemsegError
+from femseg.output import OutputDir
+from femseg.scenes import hopper
+
+# a small hopper (W = 120 mm, H = 150 mm, delta = 18 mm) emptied at 4000 mm^2/s in ~2.3 s
+MINI = {
+    "hopper": {"W": 120.0, "W_o": 24.0, "H": 150.0, "Q": 4000.0, "delta": 6.0},
+    "mixture": {"distribution": "discrete", "values": [1.0, 2.0], "d0": 2.0},
+    "numerics": {"h_layer": 5.0, "h_bulk": 12.0, "h_kinematics": 6.0, "dt": 0.05},
+    "run": {"times": [0.0, 2.4], "layer_times": [1.0], "heights": [20.0, 40.0],
+            "line_points": 41, "checkpoint_every": 10},
+    "outputs": {"fields": False, "figures": False},
+}
+
+
+def mini(**sections):
+    """MINI with sections updated, e.g. ``mini(segregation={"enabled": False})``."""
+    config = copy.deepcopy(MINI)
+    for name, values in sections.items():
+        config.setdefault(name, {}).update(values)
+    return config
+
+
+def _width_profile(path, column):
+    data = np.genfromtxt(path, delimiter=",", names=True)
+    return data[f"x_mm_{column}"], data[f"abar_{column}"]
+
+
+@pytest.mark.parametrize(("section", "values", "field"), [
+    ("hopper", {"H": 90.0}, "hopper.H"),
+    ("hopper", {"eta": 70.0}, "hopper.eta"),
+    ("hopper", {"W_o": 130.0}, "hopper.W_o"),
+    ("numerics", {"h_layer": 12.0}, "numerics.h_layer"),
+    ("initial", {"state": "file"}, "initial.file"),
+])
+def test_bad_inputs_name_the_field(section, values, field, mpi_tmp_path):
+    out = OutputDir.create(mpi_tmp_path / "bad", comm=MPI.COMM_WORLD)
+    with pytest.raises(FemsegError, match=f"^{field.replace('.', '[.]')}"):
+        hopper.run(mini(**{section: values}), out, comm=MPI.COMM_WORLD, quiet=True)
+
+
+def test_no_false_segregation_through_motion_and_remeshing(mpi_tmp_path):
+    """Segregation off, mixed start: the discharge keeps the feed PSD, budgets close."""
+    out = OutputDir.create(mpi_tmp_path / "off", comm=MPI.COMM_WORLD)
+    s = hopper.run(mini(segregation={"enabled": False}), out, comm=MPI.COMM_WORLD, quiet=True)
+    assert s["status"] == "complete"
+    assert s["remesh"]["count"] >= 3  # measured 8 (quality, the kink window, the switch)
+    ratio = np.asarray(s["discharge"]["a_d_over_a_t"])
+    assert np.max(np.abs(ratio - 1.0)) < 1e-6  # measured 4e-16
+    assert s["budget"]["worst"] < 1e-6  # measured 3e-11 (the switch step)
+    assert s["time"]["V_d_over_V_t"] > 0.9  # measured 0.93: layer bottom at the outlet
+    # a constant stays constant (exact discrete GCL, exact streamlines) except for the
+    # 5e-12 s step onto the switch, where the corner is merged with the wall kink: 1.3e-9
+    lo, hi = s["concentration"]["min"], s["concentration"]["max"]
+    assert abs(lo - 0.5) < 1e-8 and abs(hi - 0.5) < 1e-8
+
+
+def test_mixed_start_segregates_along_the_centre_line(mpi_tmp_path):
+    """Segregation on: a_d/a_t stays within a few percent of 1, large particles collect along
+    the centre line below the V's low point (the seed's fig. 5.2), budgets close."""
+    comm = MPI.COMM_WORLD
+    out = OutputDir.create(mpi_tmp_path / "on", comm=comm)
+    s = hopper.run(mini(), out, comm=comm, quiet=True)
+    assert s["status"] == "complete"
+    ratio = np.asarray(s["discharge"]["a_d_over_a_t"])
+    assert 1e-3 < np.max(np.abs(ratio - 1.0)) < 0.05  # measured 6.3e-3
+    assert s["budget"]["worst"] < 1e-6
+    assert s["sum_drift"] < 1e-12  # eliminated closure: sum c = 1 exactly
+    assert max(e["identity"] for e in s["exchange_identity"]) < 1e-10
+    for d in s["descent"]:  # the mesh follows the V of MOVING §3
+        assert d["z_c_mesh"] == pytest.approx(d["z_c"], abs=1e-12)
+        assert d["area_mesh"] == pytest.approx(d["area"], rel=1e-12)
+    if comm.rank == 0:
+        x, a = _width_profile(out.path / "profiles" / "width_t2.4.csv", "40")
+        centre, side = a[-1], np.nanmean(a[: len(a) // 2])
+        assert centre > 1.05 * side  # measured 3.33 mm against 2.97 mm (mean 3 mm)

@@ -35,7 +35,7 @@ def straight(workdir):
 
 
 def _final_state(directory: Path) -> np.ndarray:
-    with np.load(sorted((directory / "checkpoint").glob("step_*.npz"))[-1]) as data:
+    with np.load(max((directory / "checkpoint").glob("step_*.npz"))) as data:
         return data["C_old"]
 
 

@@ -81,6 +81,6 @@ def test_mixed_start_segregates_along_the_centre_line(mpi_tmp_path):
         assert d["z_c_mesh"] == pytest.approx(d["z_c"], abs=1e-12)
         assert d["area_mesh"] == pytest.approx(d["area"], rel=1e-12)
     if comm.rank == 0:
-        x, a = _width_profile(out.path / "profiles" / "width_t2.4.csv", "40")
+        _, a = _width_profile(out.path / "profiles" / "width_t2.4.csv", "40")
         centre, side = a[-1], np.nanmean(a[: len(a) // 2])
         assert centre > 1.05 * side  # measured 3.33 mm against 2.97 mm (mean 3 mm)

@@ -1,59 +1,86 @@
-"""Arbitrary Lagrangian–Eulerian (ALE) mesh motion for moving-boundary scenes (heap, hopper).
+"""Geometry levels and mesh placement for conservative ALE steps (derived in MOVING.md §1).
 
-The species form (``forms/transport.py``) is written in ALE form,
+The species forms on a moving mesh (``forms/transport.py``) are the conservative ALE statement
+d/dt int_{Omega(t)} c v + fluxes relative to the mesh, assembled on one configuration per step with
+the other levels mapped to it exactly. :class:`AleGeometry` keeps the node positions of the
+accepted levels x^{n-1}, x^n and, for a step to x^{n+1}, sets the mesh velocities and places the
+mesh where the scheme assembles:
 
-    dc/dt|_mesh + div(b c) - u_m . grad(c) - div(K grad c) = f,
+==========  =======================================  ==================================
+scheme      ``mesh.geometry.x`` during the step      kinematics evaluated at
+==========  =======================================  ==================================
+euler, cn   midpoint x^{n+1/2} = (x^n + x^{n+1})/2   t_{n+1} (euler), t_{n+1/2} (cn)
+bdf2        x^{n+1}                                  t_{n+1}
+==========  =======================================  ==================================
 
-so a scene whose domain deforms moves the mesh nodes and supplies the mesh velocity u_m. A step
-t_n -> t_{n+1} with a node displacement d is taken as: ``set_displacement(d)``, ``move(dt)``
-(nodes x <- x + d, u_m = d / dt), then the species solve on the new configuration. Concentration
-dofs stay attached to the moving nodes, so ``c_old`` is the previous level *at the moved nodes*,
-exactly what the mesh-frame time derivative needs. Assembly reads the geometry on every call, so
-nothing is recompiled after a motion.
+A driver's step is::
 
-The ALE term -u_m . grad(c) is non-conservative: the mesh-frame time derivative is not written as
-d(int c dx)/dt, so on a deforming mesh int c dx is conserved only up to a discrete geometric
-conservation law (GCL) error of order dt (measured in ``tests/test_ale.py``).
+    ale.begin_step(x_new, dt, scheme)   # u_m, u_m_prev set; mesh at the assembly configuration
+    kinematics.update(t_assembly, domain); system.solve(scheme=scheme)
+    fluxes = integrals.flux(...)         # budgets: declared fluxes on the assembly configuration
+    ale.end_step()                       # accept: mesh at x^{n+1}, levels shifted
+    # or ale.cancel_step()               # reject: mesh back at x^n
 
-On a boundary that moves with the material (u_m . n = u . n) the physical condition is zero flux
-relative to the boundary; with the form's conservative integration by parts that boundary must be
-declared ``outflow`` so that its boundary term (u . n) c = (u_m . n) c is kept.
+Each node moves on a straight line over a step, with the vector P1 mesh velocity
+u_m = (x^{n+1} - x^n)/dt (:attr:`AleGeometry.velocity`) and, for bdf2,
+u_m_prev = (x^n - x^{n-1})/dt (:attr:`AleGeometry.velocity_prev`, with the *current* dt, so the
+level x^{n-1} = x^{n+1} - dt u_m - dt u_m_prev is reproduced exactly after a step-size change).
+The velocities live in the vector P1 space of the affine coordinate element; its dofs coincide with
+the geometry nodes, and the node-for-node map is built and verified coordinate by coordinate.
 
-The displacement and mesh velocity live in the vector P1 space of the (affine) coordinate element,
-whose dofs coincide with the geometry nodes; the node-for-node map is built and verified on
-construction. When only the boundary motion is known (a rising heap surface, a draining hopper),
-:meth:`MeshMotion.extend_from_boundary` spreads it into the interior by a harmonic (Laplace)
-extension, which reproduces affine motions exactly.
+Positions are arrays ``(n_nodes, gdim)`` over this rank's *local geometry nodes* (owned and ghost,
+the rows of ``mesh.geometry.x[:, :gdim]``); the caller gives ghost nodes the same positions as their
+owners (a motion evaluated at every local node does). Assembly reads ``mesh.geometry.x``, so
+compiled forms follow the mesh without recompilation; geometric search structures (bounding-box
+trees, non-matching interpolation data) built before a placement are stale afterwards.
 """
 
 from __future__ import annotations
 
 import dolfinx_solver  # noqa: F401  (must precede dolfinx)
 
-from collections.abc import Callable
+from dataclasses import dataclass
 
 import numpy as np
-import ufl
 from dolfinx import fem
 from dolfinx import mesh as dmesh
+from mpi4py import MPI
 
-from femseg.errors import FemsegError, require_positive
-from femseg.linear import LinearSolver
+from femseg.errors import FemsegError, require_choice, require_positive
 
-__all__ = ["MeshMotion"]
+__all__ = ["AleGeometry", "AleSnapshot"]
+
+_MOVING_SCHEMES = ("euler", "cn", "bdf2")
 
 
-class MeshMotion:
-    """Move a P1 mesh's nodes in place and provide the mesh velocity u_m for the ALE term.
-
-    Args:
-        mesh: an affine (degree-1 geometry) mesh; it is moved in place.
+@dataclass(frozen=True, slots=True)
+class AleSnapshot:
+    """Accepted geometry levels x^{n-1}, x^n (copies), as returned by :meth:`AleGeometry.snapshot`.
 
     Attributes:
+        older: positions of level n-1, ``(n_nodes, gdim)``.
+        old: positions of level n, ``(n_nodes, gdim)``.
+    """
+
+    older: np.ndarray
+    old: np.ndarray
+
+
+class AleGeometry:
+    """Node positions of the levels x^{n-1}, x^n of a P1 mesh and its placement for a step.
+
+    Args:
+        mesh: an affine (degree-1 geometry) mesh, moved in place. Its current node positions
+            become both accepted levels (a mesh at rest).
+
+    Attributes:
+        mesh: the mesh.
+        gdim: geometric dimension.
         V: vector P1 space whose dofs coincide with the geometry nodes.
-        displacement: node displacement d of the pending step (Function on ``V``).
-        velocity: mesh velocity u_m = d / dt of the last step; pass it as
-            ``TransportTerms(mesh_velocity=motion.velocity)``.
+        velocity: u_m = (x^{n+1} - x^n)/dt of the pending (or last) step; pass it as
+            ``TransportTerms(mesh_velocity=ale.velocity)``.
+        velocity_prev: u_m_prev = (x^n - x^{n-1})/dt (bdf2); pass it as
+            ``TransportTerms(mesh_velocity_prev=ale.velocity_prev)``.
     """
 
     def __init__(self, mesh: dmesh.Mesh) -> None:
@@ -62,89 +89,118 @@ class MeshMotion:
         self.mesh = mesh
         self.gdim = mesh.geometry.dim
         self.V = fem.functionspace(mesh, ("Lagrange", 1, (self.gdim,)))
-        self.displacement = fem.Function(self.V, name="mesh_displacement")
         self.velocity = fem.Function(self.V, name="mesh_velocity")
+        self.velocity_prev = fem.Function(self.V, name="mesh_velocity_prev")
         self._node = self._dof_to_node()
-        self._extension: LinearSolver | None = None
-        self._boundary_value = fem.Function(self.V, name="boundary_displacement")
+        x = self._placed()
+        self._older = x.copy()
+        self._old = x.copy()
+        self._new: np.ndarray | None = None
 
     def _dof_to_node(self) -> np.ndarray:
         """Geometry node of every owned and ghost dof of ``V``, checked coordinate by coordinate."""
-        dofs = self.V.dofmap.list
-        nodes = self.mesh.geometry.dofmaps[0]
-        node_of_dof = np.full(self.V.dofmap.index_map.size_local
-                              + self.V.dofmap.index_map.num_ghosts, -1, dtype=np.int64)
-        node_of_dof[dofs.ravel()] = nodes.ravel()
-        x_dof = self.V.tabulate_dof_coordinates()[:, : self.gdim]
-        x_node = self.mesh.geometry.x[node_of_dof, : self.gdim]
-        if np.any(node_of_dof < 0) or not np.allclose(x_dof, x_node, rtol=0.0, atol=1e-12):
+        imap = self.V.dofmap.index_map
+        n_dofs = imap.size_local + imap.num_ghosts
+        n_nodes = self.mesh.geometry.x.shape[0]
+        node_of_dof = np.full(n_dofs, -1, dtype=np.int64)
+        node_of_dof[self.V.dofmap.list.ravel()] = self.mesh.geometry.dofmaps[0].ravel()
+        bijective = (n_dofs == n_nodes and np.all(node_of_dof >= 0)
+                     and np.unique(node_of_dof).size == n_nodes)
+        if bijective:
+            x_dof = self.V.tabulate_dof_coordinates()[:, : self.gdim]
+            x_node = self.mesh.geometry.x[node_of_dof, : self.gdim]
+            scale = max(1.0, float(np.abs(x_node).max(initial=0.0)))
+            bijective = np.allclose(x_dof, x_node, rtol=0.0, atol=1e-12 * scale)
+        if not self.mesh.comm.allreduce(bool(bijective), op=MPI.LAND):
             raise FemsegError("mesh", "P1 dofs do not coincide with the geometry nodes",
                               "an affine Lagrange mesh")
         return node_of_dof
 
-    def node_coordinates(self) -> np.ndarray:
-        """Current coordinates of the dofs of ``V`` (owned and ghost), shape ``(ndofs, gdim)``."""
-        return self.mesh.geometry.x[self._node, : self.gdim].copy()
+    # -- positions ------------------------------------------------------------------------------
+    @property
+    def n_nodes(self) -> int:
+        """Number of local geometry nodes (owned and ghost)."""
+        return self.mesh.geometry.x.shape[0]
 
-    def set_displacement(self, value: Callable[[np.ndarray], np.ndarray] | np.ndarray) -> None:
-        """Set the displacement of the next :meth:`move`.
+    @property
+    def pending(self) -> bool:
+        """True between :meth:`begin_step` and :meth:`end_step` / :meth:`cancel_step`."""
+        return self._new is not None
 
-        Args:
-            value: either ``fn(x) -> (gdim, npoints)`` evaluated at the current node coordinates
-                ``x`` of shape ``(gdim, npoints)``, or an array ``(ndofs, gdim)`` in the dof order
-                of ``V`` (owned and ghost dofs; see :meth:`node_coordinates`).
-        """
-        if callable(value):
-            d = np.asarray(value(self.node_coordinates().T), dtype=float).T
-        else:
-            d = np.asarray(value, dtype=float)
-        expected = (self._node.size, self.gdim)
-        if d.shape != expected:
-            raise FemsegError("displacement", f"got shape {d.shape}", f"shape {expected}")
-        if not np.all(np.isfinite(d)):
-            raise FemsegError("displacement", "contains NaN or inf", "finite values")
-        self.displacement.x.array[:] = d.ravel()
+    def _placed(self) -> np.ndarray:
+        return self.mesh.geometry.x[:, : self.gdim].copy()
 
-    def extend_from_boundary(self, value: Callable[[np.ndarray], np.ndarray]) -> None:
-        """Set the displacement to the harmonic extension of a boundary displacement.
+    def _place(self, x: np.ndarray) -> None:
+        self.mesh.geometry.x[:, : self.gdim] = x
 
-        Solves -div(grad d) = 0 with d = ``value`` on every exterior facet (compiled once, then
-        re-assembled on the current geometry), so boundary nodes move as prescribed and interior
-        nodes follow smoothly; affine motions are reproduced exactly.
+    def _check(self, field: str, x: np.ndarray) -> np.ndarray:
+        x = np.asarray(x, dtype=float)
+        expected = (self.n_nodes, self.gdim)
+        if x.shape != expected:
+            raise FemsegError(field, f"got shape {x.shape}", f"(local geometry nodes, gdim) = "
+                              f"{expected}")
+        if not np.all(np.isfinite(x)):
+            raise FemsegError(field, "contains NaN or inf", "finite positions")
+        return x
 
-        Args:
-            value: ``fn(x) -> (gdim, npoints)`` at the current node coordinates (as for
-                :meth:`set_displacement`); only its boundary values are used.
-        """
-        self.set_displacement(value)
-        self._boundary_value.x.array[:] = self.displacement.x.array
-        if self._extension is None:
-            self.mesh.topology.create_connectivity(self.mesh.topology.dim - 1,
-                                                   self.mesh.topology.dim)
-            facets = dmesh.exterior_facet_indices(self.mesh.topology)
-            dofs = fem.locate_dofs_topological(self.V, self.mesh.topology.dim - 1, facets)
-            d, w = ufl.TrialFunction(self.V), ufl.TestFunction(self.V)
-            zero = fem.Constant(self.mesh, np.zeros(self.gdim))
-            self._extension = LinearSolver(
-                ufl.inner(ufl.grad(d), ufl.grad(w)) * ufl.dx,
-                ufl.inner(zero, w) * ufl.dx,
-                bcs=[fem.dirichletbc(self._boundary_value, dofs)],
-                petsc_options={"ksp_type": "cg", "pc_type": "gamg"}, prefix="ale_extension",
-            )
-        self._extension.solve(self.displacement)
+    def positions(self) -> np.ndarray:
+        """Positions of the accepted level x^n (a copy), wherever the mesh is placed."""
+        return self._old.copy()
 
-    def move(self, dt: float) -> None:
-        """Displace the nodes by the pending displacement and set u_m = displacement / dt.
+    def _set_velocity(self, f: fem.Function, values: np.ndarray) -> None:
+        f.x.array[:] = values[self._node].ravel()
 
-        Forms need no recompilation (assembly reads ``mesh.geometry.x``), but geometric search
-        structures built before the move (bounding-box trees for point evaluation or
-        non-matching interpolation) are stale and must be rebuilt.
+    # -- a step ---------------------------------------------------------------------------------
+    def begin_step(self, x_new: np.ndarray, dt: float, scheme: str) -> None:
+        """Set u_m, u_m_prev for a step x^n -> ``x_new`` and place the mesh for ``scheme``.
+
+        Calling it again before :meth:`end_step` replaces the pending step (a retry with another
+        dt or scheme, e.g. the backward-Euler start of bdf2).
 
         Args:
-            dt: duration of the step, > 0.
+            x_new: positions x^{n+1} of the local geometry nodes, ``(n_nodes, gdim)``.
+            dt: step length, > 0; the value of the species system's dt Constant.
+            scheme: ``"euler"``, ``"cn"`` (mesh at the midpoint) or ``"bdf2"`` (mesh at x^{n+1}).
         """
+        x_new = self._check("mesh.positions", x_new)
         dt = require_positive("dt", dt)
-        d = self.displacement.x.array.reshape(-1, self.gdim)
-        self.mesh.geometry.x[self._node, : self.gdim] += d
-        self.velocity.x.array[:] = self.displacement.x.array / dt
-        self.displacement.x.array[:] = 0.0
+        require_choice("numerics.scheme", scheme, _MOVING_SCHEMES)
+        self._new = x_new.copy()
+        self._set_velocity(self.velocity, (x_new - self._old) / dt)
+        self._set_velocity(self.velocity_prev, (self._old - self._older) / dt)
+        self._place(0.5 * (self._old + x_new) if scheme in ("euler", "cn") else x_new)
+
+    def end_step(self) -> None:
+        """Accept the pending step: the mesh goes to x^{n+1}, levels shift (x^{n-1} <- x^n)."""
+        if self._new is None:
+            raise FemsegError("ale", "end_step without a pending step", "begin_step first")
+        self._older, self._old, self._new = self._old, self._new, None
+        self._place(self._old)
+
+    def cancel_step(self) -> None:
+        """Reject the pending step (if any): the mesh goes back to x^n, levels unchanged."""
+        self._new = None
+        self._place(self._old)
+
+    # -- state ----------------------------------------------------------------------------------
+    def snapshot(self) -> AleSnapshot:
+        """Copies of the accepted levels (for a rejected adaptive step or a checkpoint)."""
+        return AleSnapshot(older=self._older.copy(), old=self._old.copy())
+
+    def restore(self, snapshot: AleSnapshot) -> None:
+        """Return to ``snapshot``'s levels; a pending step is dropped, the mesh placed at x^n."""
+        self._older = self._check("mesh.positions", snapshot.older).copy()
+        self._old = self._check("mesh.positions", snapshot.old).copy()
+        self.cancel_step()
+
+    def reset(self, x: np.ndarray | None = None) -> None:
+        """Start afresh at rest at ``x`` (default: where the mesh is), after a remesh or resume.
+
+        Both levels become ``x`` (so u_m_prev = 0 for the next step), the velocities are zeroed.
+        """
+        x = self._placed() if x is None else self._check("mesh.positions", x)
+        self._older, self._old, self._new = x.copy(), x.copy(), None
+        self._place(x)
+        self.velocity.x.array[:] = 0.0
+        self.velocity_prev.x.array[:] = 0.0
+

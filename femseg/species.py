@@ -37,7 +37,14 @@ from dolfinx import fem
 from mpi4py import MPI
 
 from femseg.errors import FemsegError, require_choice, require_int, require_positive, require_range
-from femseg.forms.transport import SCHEMES, SpeciesData, TransportTerms, species_step_form
+from femseg.forms.transport import (
+    SCHEMES,
+    SpeciesData,
+    TransportTerms,
+    ale_terms,
+    declared_normal_velocity,
+    species_step_form,
+)
 from femseg.linear import LinearSolver, destroy_petsc_objects
 from femseg.segregation_operator import PrecomputedStep
 
@@ -380,9 +387,27 @@ def _with_metadata(terms: TransportTerms, metadata: dict) -> TransportTerms:
 
 
 class SpeciesIntegrals:
-    """Per-species integrals for budgets: mass int m c dx and boundary fluxes int (u.n) c ds.
+    """Per-species integrals for budgets on fixed and moving meshes (eq. 2.15; ALE in MOVING.md §1).
 
-    Each integral is one compiled scalar form over a shared Function; species values are copied in.
+    * :meth:`mass`: M = int m c dx on the mesh's *current* geometry; on a moving mesh take M^k with
+      the mesh at x^k (before ``AleGeometry.begin_step`` or after ``end_step``).
+    * :meth:`flux`: the declared-boundary flux int un c ds of the scheme's form, un the normal
+      velocity relative to the mesh (:func:`~femseg.forms.transport.declared_normal_velocity`):
+      u.n on a fixed mesh; (u - u_m).n on the midpoint configuration (theta schemes) or the
+      mapped bdf2 combination on x^{n+1}. On a moving mesh call it during the step (between
+      ``begin_step`` and ``end_step``), when the mesh is on the assembly configuration.
+    * :meth:`source`: int f dx on the current geometry (the assembly configuration in a step).
+
+    With F = sum of the declared fluxes (outflow with the species, inflow with c_in) and S the
+    source integral, each species satisfies per step (module docstring of ``forms/transport.py``)
+    M^{n+1} - M^n = dt (S - theta F(c^{n+1}) - (1 - theta) F(c^n)) (theta schemes) and
+    (3 M^{n+1} - 4 M^n + M^{n-1}) / 2 = dt (S - F(c^{n+1})) (bdf2). Each integral is one compiled
+    scalar form over a shared Function; species values are copied in.
+
+    Args:
+        system: the species system (its terms, measures, dt and mesh velocities are used).
+        facets: name -> facet-tag ids of each flux group.
+        mass: mass weight m (x~ marching), default 1.
     """
 
     def __init__(self, system: SpeciesSystem, *, facets: dict[str, tuple[int, ...]],
@@ -390,24 +415,59 @@ class SpeciesIntegrals:
         self.system = system
         terms = system.terms
         self._c = fem.Function(system.V)
-        n = ufl.FacetNormal(system.V.mesh)
-        un = ufl.dot(terms.velocity, n)
+        self._n = ufl.FacetNormal(system.V.mesh)
+        self._facets = {name: tuple(tags) for name, tags in facets.items()}
         m = 1.0 if mass is None else mass
         self._mass = fem.form(m * self._c * terms.dx)
-        self._flux = {
-            name: fem.form(sum(un * self._c * terms.ds(t) for t in tags))
-            for name, tags in facets.items()
-        }
+        self._flux: dict[str | None, dict[str, fem.Form]] = {}
+        source = system.data.source
+        self._f = fem.Function(source.function_space) if isinstance(source, fem.Function) else None
+        self._source = None if self._f is None else fem.form(self._f * terms.dx)
 
-    def _assemble(self, form, values: np.ndarray) -> float:
-        self._c.x.array[:] = values
+    def _assemble(self, form, field: fem.Function, values: np.ndarray) -> float:
+        field.x.array[:] = values
         local = fem.assemble_scalar(form)
         return self.system.comm.allreduce(local, op=MPI.SUM)
 
-    def mass(self, C: np.ndarray) -> np.ndarray:
-        """int m c_i dx for every species."""
-        return np.array([self._assemble(self._mass, C[:, i]) for i in range(C.shape[1])])
+    def _flux_forms(self, scheme: str) -> dict[str, fem.Form]:
+        terms = self.system.terms
+        key = None if terms.mesh_velocity is None else scheme  # fixed mesh: u.n for every scheme
+        if key not in self._flux:
+            ale = None if key is None else ale_terms(terms, scheme=scheme, dt=self.system.dt)
+            un = declared_normal_velocity(terms, self._n, ale)
+            self._flux[key] = {
+                name: fem.form(sum(un * self._c * terms.ds(t) for t in tags))
+                for name, tags in self._facets.items()
+            }
+        return self._flux[key]
 
-    def flux(self, name: str, C: np.ndarray) -> np.ndarray:
-        """Outward advective flux int (u.n) c_i ds through facet group ``name``, per species."""
-        return np.array([self._assemble(self._flux[name], C[:, i]) for i in range(C.shape[1])])
+    def mass(self, C: np.ndarray) -> np.ndarray:
+        """int m c_i dx on the current geometry, for every species."""
+        return np.array([self._assemble(self._mass, self._c, C[:, i]) for i in range(C.shape[1])])
+
+    def flux(self, name: str, C: np.ndarray, *, scheme: str | None = None) -> np.ndarray:
+        """Outward advective flux int un c_i ds through facet group ``name``, per species.
+
+        Args:
+            name: a facet group given to the constructor.
+            C: values ``(n_local_dofs, n)``: the species, or the inflow data for inflow facets.
+            scheme: the scheme of the step (default the system's; pass ``"euler"`` for a bdf2
+                system's start-up step). It matters only on a moving mesh.
+        """
+        if name not in self._facets:
+            raise FemsegError("facets", f"no flux group {name!r}", ", ".join(self._facets)
+                              or "(none)")
+        form = self._flux_forms(scheme or self.system.scheme)[name]
+        return np.array([self._assemble(form, self._c, C[:, i]) for i in range(C.shape[1])])
+
+    def source(self, F: np.ndarray) -> np.ndarray:
+        """int f_i dx on the current geometry for source values ``F`` (the system's source space).
+
+        Raises:
+            FemsegError: if the system has no source Function.
+        """
+        if self._source is None:
+            raise FemsegError("source", "the species system has no source",
+                              "SpeciesSystem(source_space=...)")
+        return np.array([self._assemble(self._source, self._f, F[:, i])
+                         for i in range(F.shape[1])])

@@ -387,7 +387,7 @@ def _with_metadata(terms: TransportTerms, metadata: dict) -> TransportTerms:
 
 
 class SpeciesIntegrals:
-    """Per-species integrals for budgets on fixed and moving meshes (eq. 2.15; ALE in MOVING.md §1).
+    """Per-species integrals for budgets on fixed and moving meshes (eq. 2.15, MOVING.md §1).
 
     * :meth:`mass`: M = int m c dx on the mesh's *current* geometry; on a moving mesh take M^k with
       the mesh at x^k (before ``AleGeometry.begin_step`` or after ``end_step``).

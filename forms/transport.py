@@ -42,8 +42,10 @@ n_a ds_a = cof(F_a) N ds (Nanson; cof F = det F F^{-T}).
 
   G the spatial operator with flux -c (b - u_m).grad v and declared boundaries (u - u_m).n.
   DGCL (c = 1): the mass terms give int v (J_+ - J_-)/dt, and in 2-D det(I + A) = 1 + tr A + det A,
-  so (J_+ - J_-)/dt = div u_m exactly (in 1-D too); int v div u_m = -int u_m.grad v
-  + int_boundary (u_m.n) v cancels the mesh part of G on declared boundaries and where u_m.n = 0.
+  so (J_+ - J_-)/dt = div u_m exactly (in 1-D too). With int v div u_m = -int u_m.grad v
+  + int_boundary (u_m.n) v the residual of c = 1 is int v div b - int_undeclared ((b - u_m).n) v:
+  exactly zero for a divergence-free b (e.g. a P2 stream-function velocity, no segregation) with
+  (b - u_m).n = 0 on the undeclared boundaries of the midpoint configuration.
   In 3-D det(I + A) - det(I - A) = 2 tr A + 2 det A leaves an O(dt^3) GCL defect; an exact 3-D
   statement needs the time-averaged cofactor (Simpson's rule, cof F(t) is quadratic in t) and is
   not implemented.
@@ -61,11 +63,13 @@ n_a ds_a = cof(F_a) N ds (Nanson; cof F = det F F^{-T}).
   DGCL: the theta identity on each half level gives |v|_{n+1} - |v|_n = dt int_{n+1/2} v div u_m
   and |v|_n - |v|_{n-1} = dt int_{n-1/2} v div u_m_prev, so (3|v|_{n+1} - 4|v|_n + |v|_{n-1})/(2dt)
   equals the divergence form of (3/2) M_{n+1/2} - (1/2) M_{n-1/2} up to the undeclared boundary
-  terms (3/2) int_{n+1/2} (u_m.n) v - (1/2) int_{n-1/2} (u_m_prev.n) v. The discrete GCL (and each
-  budget) is exact when u_m.n = u.n = 0 on the undeclared boundaries of every level (fixed walls,
-  nodes sliding along straight walls); a moving boundary with a mismatch must be declared, its
-  flux is then in the budget. u_m_prev is taken with the current dt, so the mapping stays exact
-  after a step-size change (the BDF2 weights themselves assume a constant dt).
+  terms (3/2) int_{n+1/2} (u_m.n) v - (1/2) int_{n-1/2} (u_m_prev.n) v, against the material
+  term int_{n+1} (u.n) v. The discrete GCL is exact when u_m.n = u.n = 0 on the undeclared
+  boundaries of every level (fixed walls, nodes sliding along straight walls); a moving boundary,
+  even one moving with the material (u.n = u_m.n, only O(dt^2) mismatch), must be declared, and its
+  flux is then in the budget (the budget itself holds exactly whatever is declared). u_m_prev is
+  taken with the current dt, so the mapping stays exact after a step-size change (the BDF2 weights
+  themselves assume a constant dt).
 
 Budgets (sum over all test functions: sum v = 1, sum grad v = 0 removes the volume fluxes and
 every SUPG term), M^k = int_{Omega^k} m c^k: theta: M^{n+1} - M^n = -dt [theta F(c^{n+1})

@@ -1,19 +1,21 @@
-"""Moving-mesh (ALE) sanity of the species operator with :class:`femseg.ale.MeshMotion`.
+"""Geometry levels of :class:`femseg.ale.AleGeometry` and the ALE forms' input checks.
 
-* The displacement space's dofs are the geometry nodes, and assembly after a motion sees the
-  moved geometry without recompiling (the area of a stretched square).
-* Pure mesh motion (u = 0) on a deforming mesh whose boundary moves leaves a uniform concentration
-  uniform to solver tolerance: the ALE term -u_m . grad(c) vanishes for uniform c.
-* A Lagrangian frame (mesh velocity = material velocity u, the moving left/right sides declared
-  ``outflow`` so their boundary flux is (u_m . n) c, see ``femseg/ale.py``) reproduces the
-  fixed-mesh Eulerian solution at material points up to the two discretisation errors.
-  Crank–Nicolson is used in both frames: with backward Euler at Courant number 1 the Eulerian
-  run's numerical diffusion U^2 dt / 2 = 5 D swamps the comparison (relative differences 0.44,
-  0.31, 0.20 at h = dt = 1/20, 1/40, 1/80). With CN the relative L2 difference is 0.074, 0.020,
-  0.0094: it must stay below 0.03 at h = dt = 1/40 and shrink by > 2.5x from h = dt = 1/20.
-* Non-conservation of the ALE form on a deforming mesh with fixed boundary (a GCL error): the
-  relative mass change over t in [0, 0.5] is 1.6e-4, 8.1e-5, 4.0e-5 for dt = 0.1, 0.05, 0.025
-  (first order), asserted small and halving with dt.
+* Placement and velocities (1-D interval and 2-D square, non-affine node maps): u_m and u_m_prev
+  equal the displacement of every velocity dof's own node over the step divided by dt (the
+  node-for-node map checked against ``tabulate_dof_coordinates`` before and after), the mesh sits
+  on the midpoint for euler/cn and on x^{n+1} for bdf2, a compiled area form follows the mesh;
+  end_step / cancel_step / snapshot / restore / reset keep the levels x^{n-1}, x^n.
+* Bad input raises :class:`FemsegError` naming the field.
+* A Lagrangian frame (the mesh translated with the material, u_m = u = (1, 0); the translated
+  sides need no declaration since (u - u_m).n = 0) reproduces the fixed-mesh Eulerian solution at
+  material points up to the two discretisation errors. Crank–Nicolson is used in both frames: with
+  backward Euler at Courant number 1 the Eulerian run's numerical diffusion U^2 dt / 2 = 5 D swamps
+  the comparison. Relative L2 difference 0.074, 0.020 at h = dt = 1/20, 1/40 (unchanged from the
+  non-conservative form: for a translation both forms coincide): it must stay below 0.03 at
+  h = dt = 1/40 and shrink by > 2.5x from h = dt = 1/20.
+
+Budgets, the discrete GCL and convergence rates on moving meshes: ``tests/test_ale_conservation.py``
+and ``tests/test_ale_mms.py``.
 """
 
 import dolfinx_solver  # noqa: F401  (must precede dolfinx)
@@ -25,10 +27,10 @@ from dolfinx import fem
 from dolfinx import mesh as dmesh
 from mpi4py import MPI
 
-from femseg.ale import MeshMotion
+from femseg.ale import AleGeometry
 from femseg.errors import FemsegError
-from femseg.forms.transport import TransportTerms
-from femseg.meshes.square import FACET_MARKERS, build_rectangle_mesh
+from femseg.forms.transport import SpeciesData, TransportTerms, species_step_form
+from femseg.meshes.square import FACET_MARKERS
 from femseg.species import PicardOptions, SpeciesSystem
 
 NORMAL = ufl.as_vector([0.0, 1.0])
@@ -40,120 +42,110 @@ def global_integral(expr, msh) -> float:
     return msh.comm.allreduce(fem.assemble_scalar(form), op=MPI.SUM)
 
 
-def test_motion_moves_nodes_and_assembly_follows():
-    """Stretching x by 1.5 moves every node, sets u_m = d/dt and changes a compiled area form."""
-    msh = build_rectangle_mesh(h=0.2).mesh
-    motion = MeshMotion(msh)
-    area = fem.form(fem.Constant(msh, 1.0) * ufl.dx(domain=msh))
-    assert msh.comm.allreduce(fem.assemble_scalar(area), op=MPI.SUM) == pytest.approx(1.0)
-    x0 = motion.node_coordinates()
-    motion.set_displacement(lambda x: np.vstack([0.5 * x[0], np.zeros_like(x[1])]))
-    motion.move(0.25)
-    assert np.allclose(motion.node_coordinates()[:, 0], 1.5 * x0[:, 0])
-    assert np.allclose(motion.V.tabulate_dof_coordinates()[:, :2], motion.node_coordinates())
-    assert np.allclose(motion.velocity.x.array.reshape(-1, 2)[:, 0], 2.0 * x0[:, 0])
-    assert msh.comm.allreduce(fem.assemble_scalar(area), op=MPI.SUM) == pytest.approx(1.5)
-
-
-def test_harmonic_extension_reproduces_affine_motion():
-    """A boundary motion that is affine extends to the same affine motion of every interior node."""
-    msh = build_rectangle_mesh(h=0.1).mesh
-    motion = MeshMotion(msh)
-    x0 = motion.node_coordinates()
-
-    def affine(x):
-        return np.vstack([0.2 * x[0] + 0.1 * x[1], -0.15 * x[1] + 0.05])
-
-    for _ in range(2):  # the second call re-uses the compiled solver on the moved mesh
-        x_before = motion.node_coordinates()
-        motion.extend_from_boundary(affine)
-        expected = affine(x_before.T).T
-        assert np.allclose(motion.displacement.x.array.reshape(-1, 2), expected, atol=1e-9)
-        motion.move(0.1)
-    assert not np.allclose(motion.node_coordinates(), x0)
-
-
-def test_motion_rejects_bad_input():
-    """Wrong displacement shape, NaN and dt <= 0 raise FemsegError naming the field."""
-    motion = MeshMotion(dmesh.create_unit_square(MPI.COMM_WORLD, 2, 2))
-    with pytest.raises(FemsegError, match="displacement"):
-        motion.set_displacement(np.zeros((3, 2)))
-    with pytest.raises(FemsegError, match="displacement"):
-        motion.set_displacement(lambda x: np.full_like(x, np.nan))
-    with pytest.raises(FemsegError, match="dt"):
-        motion.move(0.0)
-
-
-def deforming_map(X: np.ndarray, t: float, *, boundary_moves: bool) -> np.ndarray:
-    """Node positions at time t of the reference nodes X (shape (n, 2))."""
-    bump = np.sin(np.pi * X[:, 0]) * np.sin(np.pi * X[:, 1])
-    x = X.copy()
-    x[:, 0] += 0.1 * np.sin(2.0 * t) * bump
-    x[:, 1] += 0.1 * np.sin(3.0 * t) * bump * (X[:, 0] - 0.5)
-    if boundary_moves:
-        x[:, 0] *= 1.0 + 0.3 * t
-        x[:, 1] *= 1.0 + 0.2 * np.sin(t)
+def node_map(X: np.ndarray, t: float) -> np.ndarray:
+    """A non-affine motion: stretch plus an interior bump (any dimension)."""
+    bump = np.prod(np.sin(np.pi * X), axis=1) * np.sin(3.0 * t)
+    x = X * (1.0 + 0.2 * t) + 0.05 * bump[:, None]
+    x[:, 0] += 0.03 * np.sin(2.0 * np.pi * X[:, 0]) * t
     return x
 
 
-def deforming_system(msh, motion, *, diffusivity: float, dt: float) -> SpeciesSystem:
-    """Two species, no flow, no segregation, isotropic diffusion, ALE mesh velocity."""
-    terms = TransportTerms(
-        velocity=ufl.as_vector([0.0, 0.0]), shear_rate=0.0, normal=NORMAL,
-        diffusivity=fem.Constant(msh, diffusivity), mesh_velocity=motion.velocity,
-        dx=ufl.dx(domain=msh), ds=ufl.ds(domain=msh), supg="full",
-    )
+def make_mesh(kind: str) -> dmesh.Mesh:
+    """A small interval or unit square on the world communicator."""
+    if kind == "interval":
+        return dmesh.create_unit_interval(MPI.COMM_WORLD, 7)
+    return dmesh.create_unit_square(MPI.COMM_WORLD, 4, 3)
+
+
+@pytest.mark.parametrize("kind", ["interval", "square"])
+def test_levels_placement_and_velocities(kind):
+    """u_m, u_m_prev node for node; mesh on the assembly configuration; levels kept."""
+    msh = make_mesh(kind)
+    ale = AleGeometry(msh)
+    gdim = ale.gdim
+    area = fem.form(fem.Constant(msh, 1.0) * ufl.dx(domain=msh))  # compiled once
+
+    def dof_x() -> np.ndarray:
+        return ale.V.tabulate_dof_coordinates()[:, :gdim]
+
+    def measure() -> float:
+        return msh.comm.allreduce(fem.assemble_scalar(area), op=MPI.SUM)
+
+    X = ale.positions()
+    assert np.array_equal(X, msh.geometry.x[:, :gdim]) and ale.n_nodes == X.shape[0]
+    dt = 0.25
+    x1, x2, x3 = (node_map(X, k * dt) for k in (1, 2, 3))
+
+    at_0 = dof_x()
+    ale.begin_step(x1, dt, "cn")
+    assert ale.pending and np.allclose(msh.geometry.x[:, :gdim], 0.5 * (X + x1))
+    assert np.allclose(ale.positions(), X)  # the accepted level is still x^n
+    at_mid = dof_x()
+    ale.end_step()
+    at_1 = dof_x()
+    velocity = ale.velocity.x.array.reshape(-1, gdim)
+    assert np.allclose(velocity, (at_1 - at_0) / dt, rtol=0, atol=1e-13)
+    assert np.allclose(at_mid, 0.5 * (at_0 + at_1), rtol=0, atol=1e-13)
+    assert np.allclose(msh.geometry.x[:, :gdim], x1) and np.allclose(ale.positions(), x1)
+    assert np.abs(velocity).max() > 0.1
+    assert measure() == pytest.approx((1.0 + 0.2 * dt) ** gdim)  # boundary nodes slide
+
+    ale.begin_step(x2, dt, "bdf2")  # the mesh assembles on x^{n+1}
+    assert np.allclose(msh.geometry.x[:, :gdim], x2)
+    assert measure() == pytest.approx((1.0 + 0.4 * dt) ** gdim)
+    at_2 = dof_x()
+    assert np.allclose(ale.velocity.x.array.reshape(-1, gdim), (at_2 - at_1) / dt, atol=1e-13)
+    assert np.allclose(ale.velocity_prev.x.array.reshape(-1, gdim), (at_1 - at_0) / dt,
+                       atol=1e-13)
+    ale.cancel_step()  # rejected: back at x^n, levels unchanged
+    assert not ale.pending and np.allclose(msh.geometry.x[:, :gdim], x1)
+
+    snap = ale.snapshot()
+    ale.begin_step(x2, dt, "euler")
+    ale.end_step()
+    ale.begin_step(x3, dt, "euler")
+    ale.end_step()
+    ale.restore(snap)  # back to levels (X, x1)
+    assert np.allclose(msh.geometry.x[:, :gdim], x1)
+    ale.begin_step(x2, 0.5 * dt, "bdf2")  # u_m_prev uses the current dt
+    assert np.allclose(ale.velocity_prev.x.array.reshape(-1, gdim), (at_1 - at_0) / (0.5 * dt),
+                       atol=1e-12)
+    ale.reset(x2)  # at rest at x2
+    assert np.allclose(msh.geometry.x[:, :gdim], x2) and not ale.pending
+    assert not ale.velocity.x.array.any() and not ale.velocity_prev.x.array.any()
+    ale.begin_step(x3, dt, "bdf2")
+    assert not ale.velocity_prev.x.array.any()
+
+
+def test_bad_input_names_the_field():
+    """Wrong shape, NaN, dt <= 0, a steady scheme, end_step without a step, inconsistent terms."""
+    msh = dmesh.create_unit_square(MPI.COMM_WORLD, 2, 2)
+    ale = AleGeometry(msh)
+    X = ale.positions()
+    with pytest.raises(FemsegError, match="mesh.positions"):
+        ale.begin_step(np.zeros((X.shape[0] + 1, 2)), 0.1, "cn")
+    with pytest.raises(FemsegError, match="mesh.positions"):
+        ale.begin_step(np.full_like(X, np.nan), 0.1, "cn")
+    with pytest.raises(FemsegError, match="dt"):
+        ale.begin_step(X, 0.0, "cn")
+    with pytest.raises(FemsegError, match="numerics.scheme"):
+        ale.begin_step(X, 0.1, "steady")
+    with pytest.raises(FemsegError, match="ale"):
+        ale.end_step()
+    common = {"velocity": ufl.as_vector([0.0, 0.0]), "shear_rate": 0.0, "normal": NORMAL,
+              "diffusivity": fem.Constant(msh, 0.1), "dx": ufl.dx(domain=msh),
+              "ds": ufl.ds(domain=msh)}
+    with pytest.raises(FemsegError, match="mesh_velocity_prev"):
+        TransportTerms(mesh_velocity_prev=ale.velocity_prev, **common)
     V = fem.functionspace(msh, ("Lagrange", 1))
-    return SpeciesSystem(V, terms, segregation=np.array([[0.0, -1.0], [1.0, 0.0]]),
-                         scheme="euler", dt=fem.Constant(msh, dt),
-                         picard=PicardOptions(tol=1e-12), prefix="ale_deform")
-
-
-def run_deforming(msh, system, motion, *, steps: int, dt: float, boundary_moves: bool):
-    """Step the deforming mesh from t = 0 to steps * dt."""
-    X_ref = motion.node_coordinates()
-    for k in range(steps):
-        x_now = deforming_map(X_ref, k * dt, boundary_moves=boundary_moves)
-        x_new = deforming_map(X_ref, (k + 1) * dt, boundary_moves=boundary_moves)
-        motion.set_displacement(x_new - x_now)
-        motion.move(dt)
-        system.solve()
-        system.advance()
-
-
-def test_pure_motion_keeps_uniform_state():
-    """u = 0 on a mesh stretched by 30 % with moving boundary: c stays (0.3, 0.7) to 1e-10."""
-    msh = build_rectangle_mesh(h=0.1).mesh
-    motion = MeshMotion(msh)
-    system = deforming_system(msh, motion, diffusivity=0.01, dt=0.1)
-    C0 = np.tile([0.3, 0.7], (system.n_local, 1))
-    system.set_state(C0)
-    run_deforming(msh, system, motion, steps=10, dt=0.1, boundary_moves=True)
-    owned = system.n_owned
-    change = msh.comm.allreduce(np.abs(system.C[:owned] - C0[:owned]).max(), op=MPI.MAX)
-    assert change < 1e-10
-    area = global_integral(fem.Constant(msh, 1.0), msh)
-    assert area == pytest.approx(1.3 * (1 + 0.2 * np.sin(1.0)))
-
-
-def gcl_mass_error(dt: float) -> float:
-    """Relative change of int c dx over t in [0, 0.5] with interior mesh motion, fixed boundary."""
-    msh = build_rectangle_mesh(h=0.1).mesh
-    motion = MeshMotion(msh)
-    system = deforming_system(msh, motion, diffusivity=0.01, dt=dt)
-    x = system.V.tabulate_dof_coordinates()
-    c1 = 0.5 + 0.3 * np.cos(np.pi * x[:, 0]) * np.cos(np.pi * x[:, 1])
-    system.set_state(np.column_stack([c1, 1.0 - c1]))
-    mass0 = global_integral(system.species_function(0), msh)
-    run_deforming(msh, system, motion, steps=round(0.5 / dt), dt=dt, boundary_moves=False)
-    return abs(global_integral(system.species_function(0), msh) - mass0) / mass0
-
-
-def test_deforming_mesh_mass_error_is_first_order():
-    """The non-conservative ALE form loses O(dt) mass on a deforming mesh (measured, bounded)."""
-    errors = np.array([gcl_mass_error(dt) for dt in (0.1, 0.05)])
-    assert errors[0] < 1e-3
-    assert 1.6 < errors[0] / errors[1] < 2.5, errors
+    data = SpeciesData(seg=fem.Function(V), c_old=fem.Function(V), c_older=fem.Function(V))
+    dt = fem.Constant(msh, 0.1)
+    terms = TransportTerms(mesh_velocity=ale.velocity, **common)
+    with pytest.raises(FemsegError, match="mesh_velocity_prev"):
+        species_step_form(V, terms, data, scheme="bdf2", dt=dt)
+    with pytest.raises(FemsegError, match="numerics.scheme"):
+        species_step_form(V, terms, data, scheme="steady")
+    species_step_form(V, terms, data, scheme="cn", dt=dt)  # the theta forms need no u_m_prev
 
 
 def blob(x: np.ndarray) -> np.ndarray:
@@ -166,7 +158,7 @@ def translated_blob(n: int, dt: float, *, lagrangian: bool):
     """Advect, segregate and diffuse the blob for t in [0, 0.5] with u = (1, 0) (Crank–Nicolson).
 
     Eulerian: fixed mesh on [0, 2] x [0, 1], inflow (c_in = (0, 1)) on the left, outflow on the
-    right. Lagrangian: the same mesh translated with u (u_m = u), both moving sides ``outflow``.
+    right. Lagrangian: the same mesh translated with u (u_m = u), no declared boundaries.
     """
     msh = dmesh.create_rectangle(MPI.COMM_WORLD, [[0.0, 0.0], [2.0, 1.0]], [2 * n, n])
     fdim = msh.topology.dim - 1
@@ -178,13 +170,13 @@ def translated_blob(n: int, dt: float, *, lagrangian: bool):
     order = np.argsort(np.concatenate(facets))
     tags = dmesh.meshtags(msh, fdim, np.concatenate(facets)[order], np.concatenate(values)[order])
     left, right = FACET_MARKERS["left"], FACET_MARKERS["right"]
-    motion = MeshMotion(msh) if lagrangian else None
+    ale = AleGeometry(msh) if lagrangian else None
     terms = TransportTerms(
         velocity=ufl.as_vector([1.0, 0.0]), shear_rate=1.0, normal=NORMAL,
         diffusivity=fem.Constant(msh, 0.005),
-        mesh_velocity=motion.velocity if lagrangian else None,
+        mesh_velocity=ale.velocity if lagrangian else None,
         dx=ufl.dx(domain=msh), ds=ufl.Measure("ds", domain=msh, subdomain_data=tags),
-        outflow=(left, right) if lagrangian else (right,), inflow=() if lagrangian else (left,),
+        outflow=() if lagrangian else (right,), inflow=() if lagrangian else (left,),
         supg="full",
     )
     V = fem.functionspace(msh, ("Lagrange", 1))
@@ -196,9 +188,10 @@ def translated_blob(n: int, dt: float, *, lagrangian: bool):
     system.set_state(system.interpolate_state(blob))
     for _ in range(round(0.5 / dt)):
         if lagrangian:
-            motion.set_displacement(np.tile([dt, 0.0], (system.n_local, 1)))
-            motion.move(dt)
+            ale.begin_step(ale.positions() + np.array([dt, 0.0]), dt, "cn")
         system.solve()
+        if lagrangian:
+            ale.end_step()
         system.advance()
     return system
 
@@ -221,5 +214,6 @@ def test_lagrangian_frame_matches_eulerian():
     """Relative L2 difference below 0.03 at h = dt = 1/40, shrinking > 2.5x from h = dt = 1/20."""
     coarse = lagrangian_difference(20, 0.05)
     fine = lagrangian_difference(40, 0.025)
+    print(f"Lagrangian vs Eulerian: {coarse:.4f}, {fine:.4f}")
     assert fine < 0.03
     assert coarse / fine > 2.5, (coarse, fine)

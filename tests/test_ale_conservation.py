@@ -22,9 +22,14 @@ configuration, S the source integral)
     bdf2:           (3 M^{n+1} - 4 M^n + M^{n-1}) / 2 = dt (S - F(c^{n+1}))
 
 must hold to 1e-12 relative to max |M| (bdf2 starts with one backward-Euler step); a constant
-state must stay constant to 1e-12 (discrete GCL). Measured (1 and 2 ranks, LU): largest budget
-residual 4.6e-16 relative, largest GCL change 1.4e-15, over every case, scheme and SUPG mode, while
-masses change by up to 5 % per step and the area of the ``outflow`` mesh by 25 %.
+state must stay constant to 1e-12 (discrete GCL). The budget holds for every linear solve whatever
+the lagged percolation speed, so two Picard sweeps per step suffice (LU solves). Measured over
+every case, scheme and SUPG mode (4 steps of 0.05): largest budget residual 5.0e-15 (1 rank),
+2.6e-15 (2 ranks); largest GCL change 2.4e-15 (1 rank), 1.6e-15 (2 ranks); meanwhile each
+species' volume changes by 3.5-25 % and the area of the moving-top and interval meshes by > 5 %.
+Mutations each caught here: no J in the theta mass terms; u.n instead of (u - u_m).n on declared
+facets (form or budget); cn placed on x^{n+1}; bdf2 with u_m_prev = 0, a wrong J_{n-1}, or the
+mesh flux not mapped (volume or Nanson part: GCL only, the budget still closes).
 """
 
 import dolfinx_solver  # noqa: F401  (must precede dolfinx)

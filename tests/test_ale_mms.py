@@ -48,7 +48,7 @@ def exact(x, t) -> list:
 
 def velocity(x, t):
     """Divergence-free u = curl psi (UFL) at coordinates x and time t."""
-    psi = ufl.sin(ufl.pi * x[0]) * ufl.sin(ufl.pi * x[1]) * (1.0 + 0.5 * ufl.sin(t)) / (2.0 * ufl.pi)
+    psi = ufl.sin(ufl.pi * x[0]) * ufl.sin(ufl.pi * x[1]) * (1.0 + 0.5 * ufl.sin(t)) / (2 * ufl.pi)
     return ufl.as_vector([psi.dx(1), -psi.dx(0)])
 
 
@@ -145,9 +145,13 @@ class MovingMMS:
 
 @pytest.mark.parametrize("scheme", ["cn", "bdf2"])
 def test_moving_mesh_p1_spatial_rate(scheme):
-    """P1 L2 rate 2 +- 0.15 per species, h and dt halved together (n = 8, 16, 32; dt = T/n).
+    """P1 L2 rate 2 +- 0.1 per species, h and dt halved together (n = 4, 8, 16; dt = T/n).
 
-    SUPG "full" with the transient tau. Measured: see RATES_SPACE in the report of this file.
+    SUPG "full" with the transient tau. Measured (species 1, 2, 3; 1 and 2 ranks):
+    cn errors 4.9e-3, 1.3e-3, 5.9e-3 (n = 4) ... 3.1e-4, 8.0e-5, 3.7e-4 (n = 16), rates
+    (2.00, 2.01, 1.99), (2.01, 1.99, 2.00); bdf2 errors 5.9e-3, 3.6e-3, 9.1e-3 ... 3.8e-4,
+    2.3e-4, 5.9e-4, rates (1.97, 1.98, 1.97), (2.00, 2.01, 2.00). (n = 8, 16, 32 gave
+    (2.01, 1.99, 2.00), (2.00, 1.98, 2.00) for cn.)
     """
     levels = (4, 8, 16)
     errors = []
@@ -157,7 +161,7 @@ def test_moving_mesh_p1_spatial_rate(scheme):
     errors = np.array(errors)
     rates = np.log2(errors[:-1] / errors[1:])
     print(f"{scheme}: errors {errors.tolist()}, rates {rates.tolist()}")
-    assert np.all(np.abs(rates - 2.0) <= 0.15), (errors, rates)
+    assert np.all(np.abs(rates - 2.0) <= 0.1), (errors, rates)
 
 
 EXPECTED_ORDER = {"euler": 1.0, "cn": 2.0, "bdf2": 2.0}
@@ -166,14 +170,18 @@ STEPS = {"euler": (4, 8, 16, 32), "cn": (4, 8, 16, 32), "bdf2": (8, 16, 32, 64)}
 
 @pytest.mark.parametrize("scheme", ["euler", "cn", "bdf2"])
 def test_moving_mesh_temporal_order(scheme):
-    """Self-convergence order in dt on the moving 8 x 8 mesh: 1 (euler), 2 (cn, bdf2), +- 0.15.
+    """Self-convergence order in dt on the moving 8 x 8 mesh: 1 (euler), 2 (cn, bdf2), +- 0.1.
 
-    SUPG "full" with the step-independent tau (``supg_time_term=False``; the transient tau changes
-    the spatial scheme with dt, see ``tests/test_time_order.py``). Measured: see below.
+    e(dt) = ||c_dt(T) - c_{dt/2}(T)||_L2 (the same mesh motion at every dt). SUPG "full" with the
+    step-independent tau (``supg_time_term=False``; the transient tau changes the spatial scheme
+    with dt, see ``tests/test_time_order.py``). Measured rates: euler 0.96, 0.98 (dt = T/4 ...
+    T/32); cn 2.03, 2.06 (T/4 ... T/32); bdf2 2.004, 2.004 (T/8 ... T/64). With the SUPG mesh
+    velocity of bdf2 taken as u_m instead of (3/2) u_m - (1/2) u_m_prev, bdf2 gave 1.96, 1.87.
     """
     problem = MovingMMS(8, scheme, supg_time_term=False)
     states = [problem.run(n) for n in STEPS[scheme]]
-    errors = np.array([problem.difference(a, b) for a, b in zip(states, states[1:])])
+    pairs = zip(states[:-1], states[1:], strict=True)
+    errors = np.array([problem.difference(a, b) for a, b in pairs])
     rates = np.log2(errors[:-1] / errors[1:])
     print(f"{scheme}: differences {errors.tolist()}, rates {rates.tolist()}")
-    assert np.all(np.abs(rates - EXPECTED_ORDER[scheme]) <= 0.15), (errors, rates)
+    assert np.all(np.abs(rates - EXPECTED_ORDER[scheme]) <= 0.1), (errors, rates)

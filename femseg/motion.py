@@ -27,10 +27,11 @@ condition is ``dd_t/dn = 0``. Compared with a penalty or Nitsche term this is ex
 displacement is zero to round-off, not to a penalty error), keeps the operator symmetric positive
 definite, and needs no parameter; the final positions of sliding nodes are additionally projected
 onto their line, so round-off does not accumulate over thousands of steps. The system is solved
-by LU (MUMPS), so affine motions are reproduced to round-off: an affine displacement is discrete
-harmonic on triangles and parallelogram cells, and on a sliding wall it satisfies the natural
-condition whenever the affine map keeps the wall line (e.g. a scaling about the point where two
-walls meet).
+by LU (MUMPS; the sparsity never changes, so the product ``R^T A R`` and the symbolic
+factorisation are reused from step to step), so affine motions are reproduced to round-off: an
+affine displacement is discrete harmonic on triangles and parallelogram cells, and on a sliding
+wall it satisfies the natural condition whenever the affine map keeps the wall line (e.g. a
+scaling about the point where two walls meet).
 
 Node arrays are in the order of the local geometry nodes, ``mesh.geometry.x[:, :gdim]`` (owned
 and ghost). Internally the displacement lives in the vector P1 space of the coordinate element,
@@ -613,8 +614,10 @@ class MeshMotion:
         self._A.zeroEntries()
         fem_petsc.assemble_matrix(self._A, self._a)
         self._A.assemble()
-        destroy_petsc_objects(self._C)
-        self._C.append(self._A.PtAP(self._R))
+        if self._C:  # same sparsity every step: reuse the product and the symbolic factorisation
+            self._A.PtAP(self._R, result=self._C[0])
+        else:
+            self._C.append(self._A.PtAP(self._R))
         C = self._C[0]
         self._bc.x.array[:] = d_bc.ravel()
         with self._rhs.localForm() as local:

@@ -9,12 +9,14 @@ moves the concentrations with :func:`transfer`.
 
 Transfer. The n species are interpolated nodally (P1) from the old mesh to the new one in one
 blocked ``Function.interpolate_nonmatching`` call (MPI-safe: DOLFINx locates every new node in
-the distributed old mesh). Inside an old cell the new nodal values are convex combinations of the
-old ones, so ``c >= 0`` and ``sum_i c_i = 1`` are kept; a new node slightly outside the old
-polygon (round-off on a straight wall, a chord of a curved one) takes the polynomial of the
-nearest old cell, which keeps ``sum_i c_i = 1`` but may undershoot by the extrapolation. A
-constant component 1 travels in the same call: a node no old cell reached (farther outside than
-the search padding) is reported as an error instead of silently receiving zero.
+the distributed old mesh; the call runs on a cover of the owned nodes by cells and the ghosts
+are then updated from their owners). Inside an old cell the new nodal values are convex
+combinations of the old ones, so ``c >= 0`` and ``sum_i c_i = 1`` are kept; a new node slightly
+outside the old polygon (round-off on a straight wall, a chord of a curved one) takes the
+polynomial of the nearest old cell, which keeps ``sum_i c_i = 1`` but may undershoot by the
+extrapolation. A constant component 1 travels in the same call: a node no old cell reached
+(farther outside than the search padding) is reported as an error instead of silently receiving
+zero.
 
 Volume. The P1 volume of species i is exact with lumped weights,
 ``int c_i dx = sum_j m_j c_ij`` with ``m_j = int phi_j dx``; nodal interpolation changes it by
@@ -42,7 +44,7 @@ from mpi4py import MPI
 
 from femseg.domain import Domain
 from femseg.errors import FemsegError, require_int, require_positive, require_range
-from femseg.motion import MeshMotion, quality, record_reference
+from femseg.motion import MeshMotion, quality, record_reference, reference_areas
 
 __all__ = ["Remesher", "lumped_volumes", "transfer"]
 
@@ -136,7 +138,8 @@ def transfer(old: Domain, new: Domain, C_old: np.ndarray, *, restore_volume: boo
             use (default: ``fem.functionspace(mesh, ("Lagrange", 1))`` on each mesh, which has
             the dof order of any P1 space created on that mesh).
         padding: how far (absolute) outside the old mesh a new node may lie and still take the
-            nearest old cell (default: half the old mesh's longest edge).
+            nearest old cell (default: a tenth of the old mesh's longest edge; a larger padding
+            makes the search slower: 2.6x for half the longest edge).
         tol: relative volume tolerance of the restoration.
         max_iterations: iteration limit of the restoration.
 
@@ -166,7 +169,7 @@ def transfer(old: Domain, new: Domain, C_old: np.ndarray, *, restore_volume: boo
         raise FemsegError("C_old", "contains NaN or inf", "finite concentrations")
     n = C_old.shape[1]
     if padding is None:
-        padding = 0.5 * _longest_edge(old)
+        padding = 0.1 * _longest_edge(old)
     padding = require_positive("padding", padding)
     restore_volume = bool(restore_volume)
     require_range("tol", tol, 0.0, 1e-6, lo_open=True)
@@ -179,9 +182,7 @@ def transfer(old: Domain, new: Domain, C_old: np.ndarray, *, restore_volume: boo
     values = f_old.x.array.reshape(-1, n + 1)
     values[_block_map(V_old, W_old), :n] = C_old
     values[:, n] = 1.0
-    tdim = new.tdim
-    cells = np.arange(new.mesh.topology.index_map(tdim).size_local
-                      + new.mesh.topology.index_map(tdim).num_ghosts, dtype=np.int32)
+    cells = _covering_cells(V_new)
     data = fem.create_interpolation_data(W_new, W_old, cells, padding=padding)
     f_new.interpolate_nonmatching(f_old, cells, data)
     f_new.x.scatter_forward()
@@ -193,6 +194,7 @@ def transfer(old: Domain, new: Domain, C_old: np.ndarray, *, restore_volume: boo
         raise FemsegError("remesh", f"{lost} nodes of the new mesh lie more than {padding:.3g} "
                           "outside the old mesh", "a new mesh of the old mesh's domain")
     C_new = np.ascontiguousarray(C_all[:, :n])
+    reference_areas(new)  # the new mesh as built is the reference of its quality measure
 
     m_old, m_new = lumped_volumes(V_old), lumped_volumes(V_new)
     area_old = float(comm.allreduce(float(m_old[:n_owned_old].sum()), op=MPI.SUM))
@@ -217,6 +219,24 @@ def transfer(old: Domain, new: Domain, C_old: np.ndarray, *, restore_volume: boo
                   min=float(comm.allreduce(float(C_new[:n_owned_new].min(initial=np.inf)),
                                            op=MPI.MIN)))
     return C_new, report
+
+
+def _covering_cells(V: fem.FunctionSpace) -> np.ndarray:
+    """Local cells that together hold every owned dof (greedy; ghosts come from their owners).
+
+    A P1 node lies in about six triangles; interpolating on a cover instead of on every cell
+    halves the points DOLFINx has to locate in the old mesh (measured 0.67 s vs 1.27 s for 13k
+    cells), the dominant cost of a transfer.
+    """
+    imap = V.dofmap.index_map
+    covered = np.zeros(imap.size_local + imap.num_ghosts, dtype=bool)
+    covered[imap.size_local:] = True
+    chosen = []
+    for cell, dofs in enumerate(V.dofmap.list):
+        if not covered[dofs].all():
+            chosen.append(cell)
+            covered[dofs] = True
+    return np.array(chosen, dtype=np.int32)
 
 
 def _longest_edge(domain: Domain) -> float:

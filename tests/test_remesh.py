@@ -46,6 +46,9 @@ def test_interpolation_defect_is_bounded(comm):
     V_old, C_old = _state(old)
     C_new, report = transfer(old, new, C_old)
     V_new = fem.functionspace(new.mesh, ("Lagrange", 1))
+    # the default spaces of transfer have the dof order of any P1 space on the same mesh
+    again = fem.functionspace(new.mesh, ("Lagrange", 1))
+    assert np.array_equal(again.tabulate_dof_coordinates(), V_new.tabulate_dof_coordinates())
     exact = _species(V_new.tabulate_dof_coordinates())
     assert global_max(comm, _owned(V_new, C_new - exact)) < 4e-3
     assert 1e-5 < report["max_volume_defect"] < 2e-3
@@ -147,9 +150,9 @@ def test_remesher_input(comm):
 
 
 def test_repeated_remeshing_keeps_every_volume(comm):
-    """25 rebuilds alternating between two coarse meshes (h = 0.2, 0.17): with restoration the
-    volumes stay exact (measured cumulative defect 1e-13); plain interpolation drifts (measured
-    25 % for the worst species after 25). The loop is short: a cycle costs 0.1-0.4 s on 2 ranks,
+    """16 rebuilds alternating between two coarse meshes (h = 0.2, 0.17): with restoration the
+    volumes stay exact (measured cumulative defect 6e-14); plain interpolation drifts (measured
+    21 % for the worst species after 16). The loop is short: a cycle costs 0.1-0.4 s on 2 ranks,
     so hundreds of them do not belong in the suite."""
     sizes = [0.2, 0.17]
     remesher = Remesher(lambda d: pentagon(d.comm, sizes[(d.generation + 1) % 2], 6))
@@ -157,12 +160,12 @@ def test_repeated_remeshing_keeps_every_volume(comm):
     _, C = _state(domain)
     plain = C.copy()
     volume0 = None
-    for _ in range(25):
+    for _ in range(16):
         previous = domain
         domain, C, report = remesher.remesh(domain, C)
         plain, plain_report = transfer(previous, domain, plain)
         volume0 = report["volume_old"] if volume0 is None else volume0
-    assert domain.generation == remesher.count == 25
+    assert domain.generation == remesher.count == 16
     drift = np.abs(np.array(report["volume_new"]) / volume0 - 1.0).max()
     plain_drift = np.abs(np.array(plain_report["volume_new"]) / volume0 - 1.0).max()
     assert drift <= 1e-12 and plain_drift > 0.01

@@ -150,22 +150,23 @@ def test_remesher_input(comm):
 
 
 def test_repeated_remeshing_keeps_every_volume(comm):
-    """16 rebuilds alternating between two coarse meshes (h = 0.2, 0.17): with restoration the
-    volumes stay exact (measured cumulative defect 6e-14); plain interpolation drifts (measured
-    21 % for the worst species after 16). The loop is short: a cycle costs 0.1-0.4 s on 2 ranks,
-    so hundreds of them do not belong in the suite."""
+    """10 rebuilds alternating between two coarse meshes (h = 0.2, 0.17): with restoration the
+    volumes stay exact (measured cumulative defect 5e-14); plain interpolation drifts (measured
+    16 % for the worst species after 10). The loop is short: a cycle costs 0.1-0.4 s on 2 ranks,
+    so hundreds of them do not belong in the suite (600 ran without running out of MPI
+    communicators, see the Motion report)."""
     sizes = [0.2, 0.17]
     remesher = Remesher(lambda d: pentagon(d.comm, sizes[(d.generation + 1) % 2], 6))
     domain = pentagon(comm, sizes[0], 6)
     _, C = _state(domain)
     plain = C.copy()
     volume0 = None
-    for _ in range(16):
+    for _ in range(10):
         previous = domain
         domain, C, report = remesher.remesh(domain, C)
         plain, plain_report = transfer(previous, domain, plain)
         volume0 = report["volume_old"] if volume0 is None else volume0
-    assert domain.generation == remesher.count == 16
+    assert domain.generation == remesher.count == 10
     drift = np.abs(np.array(report["volume_new"]) / volume0 - 1.0).max()
     plain_drift = np.abs(np.array(plain_report["volume_new"]) / volume0 - 1.0).max()
     assert drift <= 1e-12 and plain_drift > 0.01

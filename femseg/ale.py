@@ -6,20 +6,22 @@ the other levels mapped to it exactly. :class:`AleGeometry` keeps the node posit
 accepted levels x^{n-1}, x^n and, for a step to x^{n+1}, sets the mesh velocities and places the
 mesh where the scheme assembles:
 
-==========  =======================================  ==================================
+==========  =======================================  ======================================
 scheme      ``mesh.geometry.x`` during the step      kinematics evaluated at
-==========  =======================================  ==================================
-euler, cn   midpoint x^{n+1/2} = (x^n + x^{n+1})/2   t_{n+1} (euler), t_{n+1/2} (cn)
+==========  =======================================  ======================================
+euler, cn   midpoint x^{n+1/2} = (x^n + x^{n+1})/2   t_{n+1/2} (cn; euler: any time in the step)
 bdf2        x^{n+1}                                  t_{n+1}
-==========  =======================================  ==================================
+==========  =======================================  ======================================
 
 A driver's step is::
 
     ale.begin_step(x_new, dt, scheme)   # u_m, u_m_prev set; mesh at the assembly configuration
-    kinematics.update(t_assembly, domain); system.solve(scheme=scheme)
-    fluxes = integrals.flux(...)         # budgets: declared fluxes on the assembly configuration
+    kinematics.update(t_assembly, domain); system.dt.value = dt; system.solve(scheme=scheme)
+    flux = integrals.step_flux(name, system.C, system.C_old, scheme=scheme)  # during the step
     ale.end_step()                       # accept: mesh at x^{n+1}, levels shifted
     # or ale.cancel_step()               # reject: mesh back at x^n
+
+(``dt`` must be the value of the species system's dt Constant: the forms' Jacobians use it.)
 
 Each node moves on a straight line over a step, with the vector P1 mesh velocity
 u_m = (x^{n+1} - x^n)/dt (:attr:`AleGeometry.velocity`) and, for bdf2,
@@ -39,7 +41,7 @@ from __future__ import annotations
 
 import dolfinx_solver  # noqa: F401  (must precede dolfinx)
 
-from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 from dolfinx import fem
@@ -48,22 +50,21 @@ from mpi4py import MPI
 
 from femseg.errors import FemsegError, require_choice, require_positive
 
-__all__ = ["AleGeometry", "AleSnapshot"]
+__all__ = ["AleGeometry", "AleLevels"]
 
 _MOVING_SCHEMES = ("euler", "cn", "bdf2")
 
 
-@dataclass(frozen=True, slots=True)
-class AleSnapshot:
-    """Accepted geometry levels x^{n-1}, x^n (copies), as returned by :meth:`AleGeometry.snapshot`.
+class AleLevels(NamedTuple):
+    """Positions of the accepted levels (copies): ``x_old, x_older = ale.positions()``.
 
     Attributes:
-        older: positions of level n-1, ``(n_nodes, gdim)``.
-        old: positions of level n, ``(n_nodes, gdim)``.
+        old: level n, ``(n_nodes, gdim)`` over the local geometry nodes.
+        older: level n-1, same shape.
     """
 
-    older: np.ndarray
     old: np.ndarray
+    older: np.ndarray
 
 
 class AleGeometry:
@@ -143,9 +144,9 @@ class AleGeometry:
             raise FemsegError(field, "contains NaN or inf", "finite positions")
         return x
 
-    def positions(self) -> np.ndarray:
-        """Positions of the accepted level x^n (a copy), wherever the mesh is placed."""
-        return self._old.copy()
+    def positions(self) -> AleLevels:
+        """Copies of the accepted levels (x^n, x^{n-1}), wherever the mesh is placed."""
+        return AleLevels(old=self._old.copy(), older=self._older.copy())
 
     def _set_velocity(self, f: fem.Function, values: np.ndarray) -> None:
         f.x.array[:] = values[self._node].ravel()
@@ -183,23 +184,28 @@ class AleGeometry:
         self._place(self._old)
 
     # -- state ----------------------------------------------------------------------------------
-    def snapshot(self) -> AleSnapshot:
-        """Copies of the accepted levels (for a rejected adaptive step or a checkpoint)."""
-        return AleSnapshot(older=self._older.copy(), old=self._old.copy())
+    def snapshot(self) -> AleLevels:
+        """Copies of the accepted levels, for a rejected adaptive step (:meth:`restore`)."""
+        return self.positions()
 
-    def restore(self, snapshot: AleSnapshot) -> None:
-        """Return to ``snapshot``'s levels; a pending step is dropped, the mesh placed at x^n."""
-        self._older = self._check("mesh.positions", snapshot.older).copy()
-        self._old = self._check("mesh.positions", snapshot.old).copy()
+    def restore(self, levels: AleLevels) -> None:
+        """Return to ``levels``; a pending step is dropped, the mesh placed at x^n."""
+        old = self._check("mesh.positions", levels.old)
+        older = self._check("mesh.positions", levels.older)
+        self._old, self._older = old.copy(), older.copy()
         self.cancel_step()
 
-    def reset(self, x: np.ndarray | None = None) -> None:
-        """Start afresh at rest at ``x`` (default: where the mesh is), after a remesh or resume.
+    def reset(self, x: np.ndarray | None = None, *, x_older: np.ndarray | None = None) -> None:
+        """Start at ``x`` (default: where the mesh is): after a remesh, or on resume.
 
-        Both levels become ``x`` (so u_m_prev = 0 for the next step), the velocities are zeroed.
+        Args:
+            x: positions of the level n; the mesh is placed there.
+            x_older: positions of the level n-1 (a resumed bdf2 run); default ``x`` (at rest,
+                u_m_prev = 0 for the next step). The velocities are zeroed.
         """
         x = self._placed() if x is None else self._check("mesh.positions", x)
-        self._older, self._old, self._new = x.copy(), x.copy(), None
+        older = x if x_older is None else self._check("mesh.positions", x_older)
+        self._older, self._old, self._new = older.copy(), x.copy(), None
         self._place(x)
         self.velocity.x.array[:] = 0.0
         self.velocity_prev.x.array[:] = 0.0

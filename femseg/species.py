@@ -397,6 +397,7 @@ class SpeciesIntegrals:
       mapped bdf2 combination on x^{n+1}. On a moving mesh call it during the step (between
       ``begin_step`` and ``end_step``), when the mesh is on the assembly configuration.
     * :meth:`source`: int f dx on the current geometry (the assembly configuration in a step).
+    * :meth:`step_flux`: the scheme-weighted flux of a step, theta F(c^{n+1}) + (1 - theta) F(c^n).
 
     With F = sum of the declared fluxes (outflow with the species, inflow with c_in) and S the
     source integral, each species satisfies per step (module docstring of ``forms/transport.py``)
@@ -459,6 +460,19 @@ class SpeciesIntegrals:
                               or "(none)")
         form = self._flux_forms(scheme or self.system.scheme)[name]
         return np.array([self._assemble(form, self._c, C[:, i]) for i in range(C.shape[1])])
+
+    def step_flux(self, name: str, C_new: np.ndarray, C_old: np.ndarray, *,
+                  scheme: str | None = None) -> np.ndarray:
+        """The step's flux as its budget books it: theta F(c^{n+1}) + (1 - theta) F(c^n).
+
+        theta = 1/2 for ``cn``, 1 for ``euler`` and ``bdf2`` (see the class docstring); on a
+        moving mesh call it during the step, before ``AleGeometry.end_step``.
+        """
+        scheme = scheme or self.system.scheme
+        flux = self.flux(name, C_new, scheme=scheme)
+        if scheme == "cn":
+            flux = 0.5 * (flux + self.flux(name, C_old, scheme=scheme))
+        return flux
 
     def source(self, F: np.ndarray) -> np.ndarray:
         """int f_i dx on the current geometry for source values ``F`` (the system's source space).

@@ -76,7 +76,7 @@ every SUPG term), M^k = int_{Omega^k} m c^k: theta: M^{n+1} - M^n = -dt [theta F
 + (1 - theta) F(c^n)] + dt int f; bdf2: (3 M^{n+1} - 4 M^n + M^{n-1})/2 = -dt F(c^{n+1}) + dt int f,
 with F the declared-boundary flux of the scheme (:func:`declared_normal_velocity`,
 :class:`femseg.species.SpeciesIntegrals`). Kinematics are evaluated on the assembly configuration,
-at t_{n+1/2} for ``cn`` and t_{n+1} for ``euler`` and ``bdf2``.
+at t_{n+1/2} for ``cn``, t_{n+1} for ``bdf2`` (any time in the step for first-order ``euler``).
 
 SUPG (streamline-upwind Petrov–Galerkin) adds sum_K int_K tau R(c) (a . grad v) with the strong
 residual R (time difference + div(b c) - w_m . grad c - div(K grad c) - f, the mesh-frame form of

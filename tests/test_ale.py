@@ -71,22 +71,24 @@ def test_levels_placement_and_velocities(kind):
     def measure() -> float:
         return msh.comm.allreduce(fem.assemble_scalar(area), op=MPI.SUM)
 
-    X = ale.positions()
+    X, X_older = ale.positions()
     assert np.array_equal(X, msh.geometry.x[:, :gdim]) and ale.n_nodes == X.shape[0]
+    assert np.array_equal(X_older, X)  # a new geometry is at rest
     dt = 0.25
     x1, x2, x3 = (node_map(X, k * dt) for k in (1, 2, 3))
 
     at_0 = dof_x()
     ale.begin_step(x1, dt, "cn")
     assert ale.pending and np.allclose(msh.geometry.x[:, :gdim], 0.5 * (X + x1))
-    assert np.allclose(ale.positions(), X)  # the accepted level is still x^n
+    assert np.allclose(ale.positions().old, X)  # the accepted level is still x^n
     at_mid = dof_x()
     ale.end_step()
     at_1 = dof_x()
     velocity = ale.velocity.x.array.reshape(-1, gdim)
     assert np.allclose(velocity, (at_1 - at_0) / dt, rtol=0, atol=1e-13)
     assert np.allclose(at_mid, 0.5 * (at_0 + at_1), rtol=0, atol=1e-13)
-    assert np.allclose(msh.geometry.x[:, :gdim], x1) and np.allclose(ale.positions(), x1)
+    assert np.allclose(msh.geometry.x[:, :gdim], x1)
+    assert np.allclose(ale.positions().old, x1) and np.allclose(ale.positions().older, X)
     assert np.abs(velocity).max() > 0.1
     assert measure() == pytest.approx((1.0 + 0.2 * dt) ** gdim)  # boundary nodes slide
 
@@ -115,13 +117,17 @@ def test_levels_placement_and_velocities(kind):
     assert not ale.velocity.x.array.any() and not ale.velocity_prev.x.array.any()
     ale.begin_step(x3, dt, "bdf2")
     assert not ale.velocity_prev.x.array.any()
+    ale.reset(x2, x_older=x1)  # a resumed run: both levels given
+    ale.begin_step(x3, dt, "bdf2")
+    assert np.allclose(ale.velocity_prev.x.array.reshape(-1, gdim), (at_2 - at_1) / dt,
+                       atol=1e-12)
 
 
 def test_bad_input_names_the_field():
     """Wrong shape, NaN, dt <= 0, a steady scheme, end_step without a step, inconsistent terms."""
     msh = dmesh.create_unit_square(MPI.COMM_WORLD, 2, 2)
     ale = AleGeometry(msh)
-    X = ale.positions()
+    X = ale.positions().old
     with pytest.raises(FemsegError, match="mesh.positions"):
         ale.begin_step(np.zeros((X.shape[0] + 1, 2)), 0.1, "cn")
     with pytest.raises(FemsegError, match="mesh.positions"):
@@ -188,7 +194,7 @@ def translated_blob(n: int, dt: float, *, lagrangian: bool):
     system.set_state(system.interpolate_state(blob))
     for _ in range(round(0.5 / dt)):
         if lagrangian:
-            ale.begin_step(ale.positions() + np.array([dt, 0.0]), dt, "cn")
+            ale.begin_step(ale.positions().old + np.array([dt, 0.0]), dt, "cn")
         system.solve()
         if lagrangian:
             ale.end_step()

@@ -93,7 +93,7 @@ class Case:
         msh = domain.mesh
         X = ufl.SpatialCoordinate(msh)
         self.ale = AleGeometry(msh)
-        self.X_ref = self.ale.positions()
+        self.X_ref = self.ale.positions().old
         terms = TransportTerms(
             velocity=velocity, shear_rate=1.0 + 0.5 * X[0] * X[len(normal) - 1], normal=normal,
             diffusivity=fem.Constant(msh, 0.01),
@@ -173,6 +173,10 @@ def test_species_budget_per_step(case, scheme, supg):
         flux_new = prob.declared_flux(system.C, scheme_k)
         flux_old = prob.declared_flux(system.C_old, scheme_k)
         source = ints.source(system.source) if system.source is not None else 0.0
+        levels = {name: (system.inflow,) * 2 if name == "inflow" else (system.C, system.C_old)
+                  for name in prob.declared}
+        booked = sum((ints.step_flux(name, *levels[name], scheme=scheme_k) for name in levels),
+                     np.zeros(system.n))  # the budget's own bookkeeping agrees with the above
         prob.ale.end_step()
         masses.append(ints.mass(system.C))
         M = masses
@@ -183,6 +187,7 @@ def test_species_budget_per_step(case, scheme, supg):
             theta = 1.0 if scheme_k == "euler" else 0.5
             accumulation = M[-1] - M[-2]
             exchange = DT * (source - theta * flux_new - (1.0 - theta) * flux_old)
+        assert np.allclose(DT * (source - booked), exchange, rtol=1e-13, atol=1e-17)
         scale = np.abs(M[-1]).max()
         worst = max(worst, np.abs(accumulation - exchange).max() / scale)
         system.advance()
@@ -191,7 +196,7 @@ def test_species_budget_per_step(case, scheme, supg):
     assert worst <= TOL, worst
     # not vacuous: every species' volume really changed and the mesh really deformed
     assert moved.min() > 5e-3, moved
-    assert np.abs(prob.ale.positions() - prob.X_ref).max() > 0.02
+    assert np.abs(prob.ale.positions().old - prob.X_ref).max() > 0.02
     if case in ("outflow", "inflow", "interval"):
         assert abs(global_area(system.V.mesh) / area0 - 1.0) > 0.05
 
@@ -223,4 +228,4 @@ def test_constant_state_stays_constant(case, scheme):
         system.advance()
     print(f"{case} {scheme}: GCL {worst:.2e}")
     assert worst <= TOL, worst
-    assert np.abs(prob.ale.positions() - prob.X_ref).max() > 0.02
+    assert np.abs(prob.ale.positions().old - prob.X_ref).max() > 0.02

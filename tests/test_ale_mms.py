@@ -61,7 +61,7 @@ class MovingMMS:
         msh.topology.create_connectivity(1, 2)
         self.msh, self.scheme = msh, scheme
         self.ale = AleGeometry(msh)
-        self.X_ref = self.ale.positions()
+        self.X_ref = self.ale.positions().old
         x = ufl.SpatialCoordinate(msh)
         self.t = fem.Constant(msh, 0.0)
         u = velocity(x, self.t)

@@ -33,10 +33,16 @@ from dataclasses import dataclass, field
 from typing import Any, Protocol
 
 import numpy as np
+import ufl
+from dolfinx import fem, la
+from mpi4py import MPI
 
+from femseg.ale import AleGeometry
 from femseg.domain import Domain
 from femseg.errors import FemsegError
 from femseg.kinematics.base import Kinematics
+from femseg.motion import reference_areas
+from femseg.remesh import transfer
 from femseg.species import SpeciesIntegrals, SpeciesSystem
 
 __all__ = [
@@ -164,30 +170,52 @@ class VolumeLedger:
     initial: np.ndarray
     outflow: dict[str, np.ndarray] = field(default_factory=dict)
     transfer_defect: np.ndarray | None = None
+    multistep: np.ndarray | None = None
+    history: list[list[float]] = field(default_factory=list)
     remeshes: list[dict[str, Any]] = field(default_factory=list)
 
     def relative_error(self, in_domain: np.ndarray) -> np.ndarray:
-        """|initial + transfer defects - in domain - outflow| / initial, per species."""
+        """|initial + transfer defects - in domain - outflow - multistep| / initial, per species."""
         out = sum(self.outflow.values(), np.zeros_like(self.initial))
         defect = 0.0 if self.transfer_defect is None else self.transfer_defect
+        multistep = 0.0 if self.multistep is None else self.multistep
         scale = np.maximum(np.abs(self.initial), 1e-300)
-        return np.abs(self.initial + defect - in_domain - out) / scale
+        return np.abs(self.initial + defect - in_domain - out - multistep) / scale
+
+    def book_volumes(self, volumes: np.ndarray, scheme: str) -> None:
+        """Record the volumes after an accepted step (BDF2 conserves a two-level combination).
+
+        A BDF2 step conserves (3 M^{n+1} - 4 M^n + M^{n-1})/2 against the booked fluxes, so the
+        account ``multistep`` collects (1/2)[(M^{n+1} - M^n) - (M^n - M^{n-1})] per BDF2 step and
+        initial = M^N + outflow + multistep holds to round-off (derived by telescoping).
+        """
+        if scheme == "bdf2" and len(self.history) == 2:
+            m_old, m_older = (np.asarray(h) for h in self.history)
+            self.multistep = self.multistep + 0.5 * ((volumes - m_old) - (m_old - m_older))
+        self.history = [volumes.tolist(), *self.history[:1]]
 
     def as_dict(self) -> dict[str, Any]:
         """JSON-able accounts."""
-        return {"initial": self.initial.tolist(),
-                "outflow": {k: v.tolist() for k, v in self.outflow.items()},
-                "transfer_defect": None if self.transfer_defect is None
-                else self.transfer_defect.tolist(),
+        def listed(a: np.ndarray | None) -> list[float] | None:
+            return None if a is None else np.asarray(a).tolist()
+
+        return {"initial": listed(self.initial),
+                "outflow": {k: listed(v) for k, v in self.outflow.items()},
+                "transfer_defect": listed(self.transfer_defect),
+                "multistep": listed(self.multistep), "history": self.history,
                 "remeshes": self.remeshes}
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> VolumeLedger:
         """Inverse of :meth:`as_dict`."""
-        defect = data["transfer_defect"]
-        return cls(initial=np.asarray(data["initial"], dtype=float),
-                   outflow={k: np.asarray(v, dtype=float) for k, v in data["outflow"].items()},
-                   transfer_defect=None if defect is None else np.asarray(defect, dtype=float),
+        def array(a: Any) -> np.ndarray | None:
+            return None if a is None else np.asarray(a, dtype=float)
+
+        return cls(initial=array(data["initial"]),
+                   outflow={k: array(v) for k, v in data["outflow"].items()},
+                   transfer_defect=array(data["transfer_defect"]),
+                   multistep=array(data["multistep"]),
+                   history=[list(h) for h in data["history"]],
                    remeshes=list(data["remeshes"]))
 
 
@@ -252,15 +280,16 @@ class MovingProblem:
     # -- set-up ----------------------------------------------------------------------------------
     def _attach(self, domain: Domain, t: float) -> None:
         """Build the ALE geometry, kinematics fields, species system and integrals on ``domain``."""
-        from femseg.ale import AleGeometry
-
         self.domain = domain
+        reference_areas(domain)  # the "as built" cell areas of the remesh test, before any move
         self.ale = AleGeometry(domain.mesh)
         self.kinematics.update(t, domain)
         self._system = self._build_system(domain, self.ale)
         self._integrals = SpeciesIntegrals(self._system, facets={
             name: domain.boundary_ids(*names) for name, names in self.flux_groups.items()})
         self._node_of_dof = _node_of_dof(self._system)
+        v = ufl.TestFunction(self._system.V)
+        self._lumped = fem.form(v * ufl.dx(domain=domain.mesh, metadata={"quadrature_degree": 1}))
 
     @property
     def system(self) -> SpeciesSystem:
@@ -274,15 +303,29 @@ class MovingProblem:
         return flag
 
     def volumes(self, C: np.ndarray | None = None) -> np.ndarray:
-        """Volume int c_i dx of every species on the current geometry."""
-        return self._integrals.mass(self._system.C_old if C is None else C)
+        """Volume int c_i dx = sum_j c_ij int phi_j dx of every species (exact for P1), current
+        geometry; one vector assembly for all species."""
+        lumped = fem.assemble_vector(self._lumped)
+        lumped.scatter_reverse(la.InsertMode.add)  # owned entries get the ghosts' contributions
+        m = lumped.array
+        owned = self._system.n_owned
+        C = self._system.C_old if C is None else C
+        return self._system.comm.allreduce(m[:owned] @ C[:owned], op=MPI.SUM)
 
     def start_ledger(self) -> VolumeLedger:
         """Open the volume accounts from the current state (call once, after the initial state)."""
-        self.ledger = VolumeLedger(initial=self.volumes(),
-                                   outflow={k: np.zeros(self._system.n) for k in self.flux_groups},
-                                   transfer_defect=np.zeros(self._system.n))
+        n = self._system.n
+        volumes = self.volumes()
+        self.ledger = VolumeLedger(initial=volumes, transfer_defect=np.zeros(n),
+                                   outflow={k: np.zeros(n) for k in self.flux_groups},
+                                   multistep=np.zeros(n), history=[volumes.tolist()])
         return self.ledger
+
+    def budget_error(self) -> np.ndarray:
+        """Per-species relative error of the volume ledger now (see :class:`VolumeLedger`)."""
+        if self.ledger is None:
+            raise FemsegError("budget", "no ledger was opened", "start_ledger() first")
+        return self.ledger.relative_error(self.volumes())
 
     # -- stepping --------------------------------------------------------------------------------
     def prepare(self, t: float, h: float, scheme: str) -> None:
@@ -313,34 +356,32 @@ class MovingProblem:
         t, h, scheme = self._pending
         system = self._system
         if self.ledger is not None:
-            theta = 1.0 if scheme in ("euler", "bdf2") else 0.5
             for name in self.flux_groups:
-                flux = theta * self._integrals.flux(name, system.C)
-                if theta < 1.0:
-                    flux = flux + (1.0 - theta) * self._integrals.flux(name, system.C_old)
-                self.ledger.outflow[name] += h * flux
+                self.ledger.outflow[name] += h * self._integrals.step_flux(
+                    name, system.C, system.C_old, scheme=scheme)
         system.advance()
         self.ale.end_step()
         self._pending = None
+        if self.ledger is not None:
+            self.ledger.book_volumes(self.volumes(), scheme)
         policy = self.remesh_policy
         if final and policy is not None and policy.needed(self.domain):
             self._remesh(policy, t_new)
 
     def _remesh(self, policy: RemeshPolicy, t: float) -> None:
-        from femseg.remesh import transfer
-
         old_domain, old_system = self.domain, self._system
         recipe = policy.recipe(old_domain, t)
         new_domain = policy.build(recipe, old_domain.generation + 1)
         before = self.volumes()
         C_new, report = transfer(old_domain, new_domain, old_system.C_old,
-                                 restore_volume=policy.restore_volume)
+                                 restore_volume=policy.restore_volume, spaces=(old_system.V, None))
         self.recipe = dict(recipe)
         self._attach(new_domain, t)
         self._system.set_state(C_new)
         after = self.volumes()
         if self.ledger is not None:
             self.ledger.transfer_defect = self.ledger.transfer_defect + (after - before)
+            self.ledger.history = [after.tolist()]  # a multistep scheme restarts here
             self.ledger.remeshes.append({
                 "t": t, "generation": new_domain.generation, "cells": new_domain.num_cells,
                 "relative_volume_defect": ((after - before) / np.maximum(np.abs(before), 1e-300)
@@ -366,7 +407,7 @@ class MovingProblem:
 
     def checkpoint_state(self) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
         """Levels and node positions (dof-keyed) plus generation, recipe and ledger."""
-        x_old, x_older = self.ale.positions()
+        x_old, x_older = self.ale.positions()  # AleLevels(old, older)
         arrays = {"C_old": self._system.C_old, "C_older": self._system.C_older,
                   "x_old": x_old[self._node_of_dof], "x_older": x_older[self._node_of_dof]}
         meta = {"generation": self.domain.generation, "recipe": self.recipe,

@@ -205,7 +205,10 @@ def transfer(old: Domain, new: Domain, C_old: np.ndarray, *, restore_volume: boo
                     "area_defect": (area_new - area_old) / area_old,
                     "sum_drift_old": _sum_drift(comm, C_old, n_owned_old)}
     if restore_volume:
-        target = vol_old * (area_new / area_old)
+        # sum_i c_i = 1 at every node makes the species volumes add up to the new area: the
+        # targets are the old volume fractions of that area (the old state's own sum-c drift,
+        # if any, is the only defect left and is reported)
+        target = vol_old * (area_new / vol_old.sum())
         C_new, iterations = _fit(comm, C_new, m_new, target, n_owned_new, area=area_old,
                                  tol=tol, max_iterations=max_iterations)
         report["iterations"] = iterations

@@ -119,7 +119,7 @@ from femseg.errors import FemsegError, require_choice
 
 SCHEMES = ("steady", "euler", "cn", "bdf2")
 SUPG_MODES = ("full", "bulk", "off")
-DIFFUSION_MODELS = ("isotropic", "normal")
+DIFFUSION_MODELS = ("isotropic", "normal", "layer_normal")
 
 __all__ = [
     "DIFFUSION_MODELS",
@@ -148,7 +148,8 @@ class TransportTerms:
         shear_rate: gamma_dot (UFL scalar), the factor of the percolation velocity (eq. 3.6).
         normal: unit vector n_hat along which percolation acts (UFL vector).
         diffusivity: scalar D (UFL expression, Constant or Function).
-        diffusion: ``"isotropic"`` (K = D I) or ``"normal"`` (K = D n n^T, no streamwise diffusion).
+        diffusion: ``"isotropic"`` (K = D I), ``"normal"`` (K = D n n^T, no streamwise diffusion)
+            or ``"layer_normal"`` (normal where layer_indicator = 1, isotropic elsewhere).
         layer_indicator: chi, 1 where segregation acts and 0 elsewhere (UFL scalar or float).
         mesh_velocity: ALE mesh velocity u_m = (x^{n+1} - x^n)/dt of the step, a vector P1
             Function on the geometry nodes (:attr:`femseg.ale.AleGeometry.velocity`), or None on
@@ -286,10 +287,20 @@ def declared_normal_velocity(terms: TransportTerms, n: ufl.core.expr.Expr,
 
 
 def diffusion_tensor(terms: TransportTerms) -> ufl.core.expr.Expr:
-    """K = D I (isotropic) or D n n^T (diffusion normal to the free surface only, eq. 2.14)."""
+    """The diffusion tensor K of the species flux -K grad c.
+
+    ``"isotropic"``: K = D I; ``"normal"``: K = D n n^T (diffusion normal to the free surface
+    only, eq. 2.13 -> 2.14); ``"layer_normal"``: K = chi D n n^T + (1 - chi) D I — normal in the
+    flowing layer and isotropic in the bulk below it, as the hopper of ch. 5 diffuses (§5.3.1).
+    """
+    identity = ufl.Identity(len(terms.normal))
+    normal = ufl.outer(terms.normal, terms.normal)
     if terms.diffusion == "isotropic":
-        return terms.diffusivity * ufl.Identity(len(terms.normal))
-    return terms.diffusivity * ufl.outer(terms.normal, terms.normal)
+        return terms.diffusivity * identity
+    if terms.diffusion == "normal":
+        return terms.diffusivity * normal
+    chi = terms.layer_indicator
+    return terms.diffusivity * (chi * normal + (1.0 - chi) * identity)
 
 
 def _flux_velocity(terms: TransportTerms, wp: ufl.core.expr.Expr) -> ufl.core.expr.Expr:

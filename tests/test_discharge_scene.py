@@ -75,7 +75,7 @@ def test_mixed_start_segregates_along_the_centre_line(mpi_tmp_path):
     ratio = np.asarray(s["discharge"]["a_d_over_a_t"])
     assert 1e-3 < np.max(np.abs(ratio - 1.0)) < 0.05  # measured 6.3e-3
     assert s["budget"]["worst"] < 1e-6
-    assert s["sum_drift"] < 1e-12  # eliminated closure: sum c = 1 exactly
+    assert s["sum_drift"] < 1e-3  # one Picard sweep: O(dt^2); measured 5e-4 (1:2 sizes)
     assert max(e["identity"] for e in s["exchange_identity"]) < 1e-10
     for d in s["descent"]:  # the mesh follows the V of MOVING §3
         assert d["z_c_mesh"] == pytest.approx(d["z_c"], abs=1e-12)

@@ -74,9 +74,8 @@ Shear rate and diffusion (eq. 5.5): in the layer ``gamma_dot = d u'/d z' = |B| G
 (MOVING.md §2 with the layer flux), in the bulk the bulk solve's ``gamma_dot``;
 ``D = C_D gamma_dot d_bar^2`` (C_D = 0.1) in both, as DG1 fields that jump at the interface.
 Segregation acts in the layer only (``layer_indicator`` = the layer's DG0 indicator), along
-``n``. The seed diffuses normal to the surface in the layer and isotropically in the bulk; the
-species forms offer one model for the whole domain (``"isotropic"`` or ``"normal"``), so this
-provider uses ``"isotropic"`` until a region-dependent tensor lands (see ``diffusion``).
+``n``. Diffusion is normal to the surface in the layer and isotropic in the bulk, as the seed
+has it (``diffusion = "layer_normal"``: ``K = chi D n n^T + (1 - chi) D I``).
 """
 
 from __future__ import annotations
@@ -537,10 +536,10 @@ class DischargeKinematics:
         diffusivity: DG1 ``D = C_D gamma_dot d_bar^2``.
         layer_indicator: DG0 indicator of the layer.
         normal: ``(sin eta, cos eta)``.
-        diffusion: ``"isotropic"`` (see the module docstring).
+        diffusion: ``"layer_normal"`` (normal in the layer, isotropic in the bulk).
     """
 
-    diffusion = "isotropic"
+    diffusion = "layer_normal"
 
     def __init__(self, geometry: DischargeGeometry, bulk: BulkStreamFunction, *, d_bar: float,
                  C_D: float = 0.1, k: float = LAYER_K) -> None:

@@ -73,6 +73,7 @@ from femseg.kinematics.discharge import (
 from femseg.kinematics.hopper import solve_bulk_velocity
 from femseg.meshes.hopper import HopperGeometry, build_hopper_mesh
 from femseg.meshes.hopper_material import build_material_domain, interface_wall_node, kink_window
+from femseg.motion import Fixed, MeshMotion, Prescribed, Sliding, quality
 from femseg.output import FieldWriter, OutputDir, atomic_write_bytes, new_figure
 from femseg.problem import MovingProblem, RemeshPolicy
 from femseg.scenes.mixture_input import build_mixture, mixture_section, scoped
@@ -148,6 +149,8 @@ SCHEMA = Section(
               doc="fixed Picard sweeps per step (0: iterate to picard_tol)"),
         Field("picard_tol", float, default=1e-8, lo=0.0, lo_open=True),
         Field("picard_max", int, default=50, lo=1),
+        Field("closure", str, default="all", choices=("all", "eliminate"),
+              doc="solve all n species, or n - 1 with c_n = 1 - sum (exact sum c)"),
         Field("quadrature_degree", int, default=2, lo=1, hi=8),
         Field("min_angle", float, default=18.0, units="deg", lo=0.0, hi=60.0,
               doc="remesh when a corner angle falls below this"),
@@ -326,8 +329,9 @@ class HopperDischarge:
         quadrature_degree: explicit quadrature degree of the species forms.
         min_angle_deg, min_area_ratio: remesh thresholds.
         restore_volume: restore species volumes at every remesh.
-        closure: ``"eliminate"`` (solve n - 1 species, ``c_n = 1 - sum``: sum c = 1 exactly,
-            which the volume restoration of a remesh needs) or ``"all"``.
+        closure: ``"all"`` (every species its own equation; with one Picard sweep sum c drifts
+            by O(dt^2) between remeshes, which renormalise it) or ``"eliminate"`` (n - 1
+            species, ``c_n = 1 - sum``: sum c = 1 exactly).
         remesh_at: extra times at which the mesh is rebuilt (tests, studies).
         petsc_options: KSP options of the species solves.
         comm: communicator.
@@ -346,7 +350,7 @@ class HopperDischarge:
                  supg: str = "bulk", picard: PicardOptions | None = None,
                  quadrature_degree: int = 2, min_angle_deg: float = 18.0,
                  min_area_ratio: float = 0.35, restore_volume: bool = True,
-                 closure: str = "eliminate", remesh_at: tuple[float, ...] = (),
+                 closure: str = "all", remesh_at: tuple[float, ...] = (),
                  petsc_options: dict | None = None,
                  comm: MPI.Comm = MPI.COMM_WORLD) -> None:
         if scheme not in ("cn", "euler"):
@@ -427,18 +431,10 @@ class HopperDischarge:
 
     # -- building blocks ----------------------------------------------------------------------
     def build(self, recipe: Mapping[str, Any], generation: int) -> Domain:
-        """The material domain of a recipe ``{"z_c": ...}`` (deterministic: resumes rebuild it).
-
-        The cell areas as built are the reference of the quality test (recorded here, so a
-        resumed run, whose nodes are then moved to the checkpoint's positions, remeshes when
-        the uninterrupted one does).
-        """
-        from femseg.motion import record_reference
-
+        """The material domain of a recipe ``{"z_c": ...}`` (deterministic: resumes rebuild it)."""
         start = time.perf_counter()
         domain = build_material_domain(self.geometry, float(recipe["z_c"]), comm=self.comm,
                                        generation=generation, **self.mesh_options)
-        record_reference(domain)
         self.timers["remesh_build"] += time.perf_counter() - start
         return domain
 
@@ -446,8 +442,6 @@ class HopperDischarge:
         return {"z_c": float(self.geometry.z_c(t))}
 
     def _needed(self, domain: Domain) -> bool:
-        from femseg.motion import quality
-
         if self._pending_remesh:
             self._pending_remesh = False
             return True
@@ -457,8 +451,6 @@ class HopperDischarge:
         return q["min_angle_deg"] < self.min_angle_deg or q["min_area_ratio"] < self.min_area_ratio
 
     def _kinds(self, domain: Domain) -> dict[str, Any]:
-        from femseg.motion import Fixed, Prescribed, Sliding
-
         g = self.geometry
         beta = g.hopper.beta
         walls = {"vertical_wall": Sliding((0.0, 0.0), (0.0, 1.0)),
@@ -470,8 +462,6 @@ class HopperDischarge:
 
     def _move(self, domain: Domain, t_old: float, t_new: float) -> np.ndarray:
         """Node positions at ``t_new``: surface and interface with the V, the rest harmonic."""
-        from femseg.motion import MeshMotion
-
         start = time.perf_counter()
         if self._motion is None or self._motion.domain is not domain:
             self._motion = MeshMotion(domain, self._kinds(domain))
@@ -816,7 +806,8 @@ def run(config: Mapping[str, Any], out: OutputDir, *, comm: MPI.Comm, quiet: boo
             picard=PicardOptions(tol=nm.picard_tol, max_iterations=nm.picard_max,
                                  sweeps=nm.picard_sweeps or None),
             quadrature_degree=nm.quadrature_degree, min_angle_deg=nm.min_angle,
-            min_area_ratio=nm.min_area_ratio, restore_volume=nm.restore_volume, comm=comm)
+            min_area_ratio=nm.min_area_ratio, restore_volume=nm.restore_volume,
+            closure=nm.closure, comm=comm)
         g = model.geometry
         C0 = sim.mixed_state() if init.state == "mixed" else \
             sim.state_from(state_file_function(init.file, model.n))

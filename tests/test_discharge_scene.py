@@ -54,13 +54,13 @@ def test_no_false_segregation_through_motion_and_remeshing(mpi_tmp_path):
     out = OutputDir.create(mpi_tmp_path / "off", comm=MPI.COMM_WORLD)
     s = hopper.run(mini(segregation={"enabled": False}), out, comm=MPI.COMM_WORLD, quiet=True)
     assert s["status"] == "complete"
-    assert s["remesh"]["count"] >= 3  # measured 8 (quality, the kink window, the switch)
+    assert s["remesh"]["count"] >= 3  # measured 12 (quality, the kink window, the switch)
     ratio = np.asarray(s["discharge"]["a_d_over_a_t"])
     assert np.max(np.abs(ratio - 1.0)) < 1e-6  # measured 4e-16
-    assert s["budget"]["worst"] < 1e-6  # measured 3e-11 (the switch step)
-    assert s["time"]["V_d_over_V_t"] > 0.9  # measured 0.93: layer bottom at the outlet
-    # a constant stays constant (exact discrete GCL, exact streamlines) except for the
-    # 5e-12 s step onto the switch, where the corner is merged with the wall kink: 1.3e-9
+    assert s["budget"]["worst"] < 1e-6  # measured 5e-13
+    assert s["time"]["V_d_over_V_t"] > 0.9  # measured 0.907: layer bottom at the outlet
+    # a constant stays constant (exact discrete GCL, exact streamlines) up to the merge of the
+    # corner with the wall kink just before the switch: measured 3e-10
     lo, hi = s["concentration"]["min"], s["concentration"]["max"]
     assert abs(lo - 0.5) < 1e-8 and abs(hi - 0.5) < 1e-8
 
@@ -74,7 +74,7 @@ def test_mixed_start_segregates_along_the_centre_line(mpi_tmp_path):
     assert s["status"] == "complete"
     ratio = np.asarray(s["discharge"]["a_d_over_a_t"])
     assert 1e-3 < np.max(np.abs(ratio - 1.0)) < 0.05  # measured 6.3e-3
-    assert s["budget"]["worst"] < 1e-6
+    assert s["budget"]["worst"] < 1e-6  # measured 4e-13
     assert s["sum_drift"] < 1e-3  # one Picard sweep: O(dt^2); measured 5e-4 (1:2 sizes)
     assert max(e["identity"] for e in s["exchange_identity"]) < 1e-10
     for d in s["descent"]:  # the mesh follows the V of MOVING §3

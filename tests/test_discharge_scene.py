@@ -3,13 +3,14 @@
 import dolfinx_solver  # noqa: F401  (must precede dolfinx / petsc4py)
 
 import copy
+import io
 
 import numpy as np
 import pytest
 from mpi4py import MPI
 
 from femseg.errors import FemsegError
-from femseg.output import OutputDir
+from femseg.output import OutputDir, atomic_write_bytes
 from femseg.scenes import hopper
 
 # a small hopper (W = 120 mm, H = 150 mm, delta = 18 mm) emptied at 4000 mm^2/s in ~2.3 s
@@ -84,3 +85,28 @@ def test_mixed_start_segregates_along_the_centre_line(mpi_tmp_path):
         _, a = _width_profile(out.path / "profiles" / "width_t2.4.csv", "40")
         centre, side = a[-1], np.nanmean(a[: len(a) // 2])
         assert centre > 1.05 * side  # measured 3.33 mm against 2.97 mm (mean 3 mm)
+
+
+def test_initial_state_from_a_file(mpi_tmp_path):
+    """A state file (node coordinates in mm, concentrations) sets the initial field: a field
+    linear in z is interpolated exactly, so the initial volumes are its exact integrals."""
+    comm = MPI.COMM_WORLD
+    path = mpi_tmp_path / "state.npz"
+    x, z = np.meshgrid(np.linspace(-1.0, 121.0, 31), np.linspace(-1.0, 201.0, 51))
+    c0 = z.ravel() / 200.0
+    if comm.rank == 0:
+        buffer = io.BytesIO()
+        np.savez(buffer, x_mm=x.ravel(), z_mm=z.ravel(), C=np.column_stack([c0, 1.0 - c0]))
+        atomic_write_bytes(path, buffer.getvalue())
+    comm.barrier()
+    out = OutputDir.create(mpi_tmp_path / "file", comm=comm)
+    s = hopper.run(mini(initial={"state": "file", "file": str(path)},
+                        run={"t_end": 0.1, "times": [0.0]}), out, comm=comm, quiet=True)
+    g = hopper.build_model(hopper.validate(mini(), hopper.SCHEMA)).geometry
+    vertices = g.polygon(g.z_c0)  # int z dA by the shoelace first moment, in m^3
+    xv, zv = vertices.T
+    cross = xv * np.roll(zv, -1) - np.roll(xv, -1) * zv
+    moment = np.sum((zv + np.roll(zv, -1)) * cross) / 6.0
+    initial = np.asarray(s["budget"]["initial"])
+    assert initial[0] == pytest.approx(moment / 0.2, rel=1e-10)
+    assert initial.sum() == pytest.approx(g.half_volume, rel=1e-12)

@@ -825,8 +825,14 @@ def run(config: Mapping[str, Any], out: OutputDir, *, comm: MPI.Comm, quiet: boo
                      "fractions": model.fractions},
             mesh={"cells": sim.domain.num_cells, "h_layer_mm": nm.h_layer,
                   "h_bulk_mm": sim.mesh_options["h_bulk"] / MM},
-            geometry_end={"t_end_s": t_end, "t_layer_at_outlet_s": g.t_end,
-                          "t_empty_s": g.t_empty, "events_s": sim.events})
+            geometry_end={
+                "t_end_s": t_end, "t_layer_at_outlet_s": g.t_end, "t_empty_s": g.t_empty,
+                "events_s": sim.events,
+                "reason": "run.t_end" if rn.t_end is not None and rn.t_end < sim.t_end else
+                "the layer bottom reaches the outlet on the centre line (one h_layer above it): "
+                "a layer of constant thickness over a bulk no longer fits below the V",
+                "outputs_skipped_s": sorted({t for t in (*rn.times, *rn.layer_times)
+                                             if t > t_end})})
         state: dict[str, Any] = {"history": [], "outputs": {}, "sum_drift": 0.0,
                                  "c_min": 1.0, "c_max": 0.0, "exchange": [], "descent": []}
 

@@ -466,7 +466,7 @@ class HopperDischarge:
         if self._motion is None or self._motion.domain is not domain:
             self._motion = MeshMotion(domain, self._kinds(domain))
         g = self.geometry
-        z_old = self._low_point(domain)
+        z_old = self.low_point(domain)
         z_new = float(g.z_c(t_new))
         self._t_new = t_new
         if any(abs(t_new - t) <= 1e-12 * max(1.0, t) for t in self._forced):
@@ -475,9 +475,10 @@ class HopperDischarge:
         self.timers["motion"] += time.perf_counter() - start
         return positions
 
-    def _low_point(self, domain: Domain) -> float:
-        """z_c through the free-surface nodes of the current mesh (collective)."""
+    def low_point(self, domain: Domain | None = None) -> float:
+        """z_c through the free-surface nodes of the (current) mesh (collective)."""
         g = self.geometry
+        domain = self.domain if domain is None else domain
         x = domain.mesh.geometry.x
         facets = domain.facets("free_surface")
         nodes = dmesh.entities_to_geometry(domain.mesh, 1, facets).ravel() if facets.size \
@@ -599,7 +600,7 @@ class HopperDischarge:
         """a_bar on the layer in (x~, z~) (fig. 5.4): x~ from the wall to the centre line along
         lines parallel to the surface, z~ = 1 + z'/delta from the layer bottom (0) to the surface."""
         g = self.geometry
-        z_c = self._low_point(self.domain)
+        z_c = self.low_point()
         eps = 1e-7
         xt = np.linspace(eps, 1.0 - eps, n_x)
         zt = np.linspace(eps, 1.0 - eps, n_z)
@@ -773,6 +774,82 @@ def discharged_psd(profile: dict[str, np.ndarray], fraction: float) -> tuple[flo
     return float(profile["fraction"][k]), inc / inc.sum()
 
 
+def _time_outputs(sim: HopperDischarge, out: OutputDir, p: Params, t: float, *,
+                  snapshot: bool, layer: bool) -> dict[str, Any]:
+    """Outputs at time ``t``: the map, width profiles and state (fig. 5.2), the layer (fig. 5.4)."""
+    label, g, comm = _label(t), sim.geometry, sim.comm
+    record: dict[str, Any] = {}
+    if snapshot:
+        columns, header = [], []
+        for height in p.run.heights:
+            if height * MM < float(g.z_c(t)):
+                x, vals = sim.width_profile(height * MM, p.run.line_points)
+                columns += [x / MM, vals]
+                header += [f"x_mm_{height:g}", f"abar_{height:g}"]
+        if p.outputs.profiles and columns:
+            out.write_csv(f"profiles/width_t{label}.csv", header, np.column_stack(columns))
+        if p.outputs.figures:
+            _map_figure(sim, out, t)
+        _save_npz(out, f"fields/state_t{label}.npz", sim.node_state())
+        if p.outputs.fields:
+            with FieldWriter(comm, out.file(f"fields/abar_t{label}.bp"),
+                             [sim.mean_function()], moving_mesh=False) as writer:
+                writer.write(t)
+    if layer:
+        xt, zt, vals = sim.layer_map(81, 21)
+        record["layer_bottom"] = {"x": xt.tolist(), "abar": vals[0].tolist()}
+        if p.outputs.profiles:
+            out.write_csv(f"layer/layer_t{label}.csv",
+                          ["x_tilde"] + [f"abar_z{z:.3f}" for z in zt],
+                          np.column_stack([xt, vals.T]))
+        if p.outputs.figures:
+            fig = new_figure(figsize=(6.0, 4.0))
+            if comm.rank == 0:
+                ax1, ax2 = fig.subplots(2, 1, sharex=True)
+                art = ax1.pcolormesh(xt, zt, vals, shading="auto", cmap="viridis")
+                fig.colorbar(art, ax=[ax1, ax2], label=f"mean size ({sim.model.units})")
+                ax1.set_ylabel("z~")
+                ax1.set_title(f"flowing layer, t = {t:g} s")
+                ax2.plot(xt, vals[0])
+                ax2.set_xlabel("x~")
+                ax2.set_ylabel("at z~ = 0")
+            out.save_figure(f"layer/layer_t{label}.png", fig)
+    return record
+
+
+def _discharge_outputs(sim: HopperDischarge, out: OutputDir, p: Params,
+                       profile: dict[str, np.ndarray]) -> dict[str, Any]:
+    """The discharge profile (fig. 5.7) and the discharged PSDs (fig. 5.8); returns the PSDs."""
+    model = sim.model
+    psds = {}
+    for f in p.run.fractions:
+        reached, comp = discharged_psd(profile, f)
+        density = comp if model.class_widths is None else comp / model.class_widths
+        psds[f"{f:g}"] = {"fraction": reached, "fractions": comp.tolist(),
+                          "pdf": density.tolist()}
+    if p.outputs.profiles:
+        out.write_csv("discharge.csv", ["t_s", "V_d_over_V_t", "a_d", "a_d_over_a_t"],
+                      np.column_stack([profile["t"], profile["fraction"], profile["a_d"],
+                                       profile["ratio"]]))
+        out.write_csv("psd.csv", ["value"] + [f"pdf_{k}" for k in psds],
+                      np.column_stack([model.values] + [v["pdf"] for v in psds.values()]))
+    if p.outputs.figures:
+        fig = new_figure(figsize=(8.0, 3.4))
+        if sim.comm.rank == 0:
+            ax1, ax2 = fig.subplots(1, 2)
+            ax1.plot(profile["fraction"], profile["ratio"])
+            ax1.axhline(1.0, color="k", lw=0.5)
+            ax1.set_xlabel("V_d/V_t")
+            ax1.set_ylabel("a_d/a_t")
+            for v in psds.values():
+                ax2.plot(model.values, v["pdf"], label=f"V_d/V_t = {v['fraction']:.2f}")
+            ax2.set_xlabel(f"size ({model.units})")
+            ax2.set_ylabel("discharged pdf")
+            ax2.legend(fontsize=7)
+        out.save_figure("discharge.png", fig)
+    return psds
+
+
 def run(config: Mapping[str, Any], out: OutputDir, *, comm: MPI.Comm, quiet: bool = False,
         resume: bool = False) -> dict[str, Any]:
     """Run the hopper discharge scene and write its outputs into ``out`` (module docstring).
@@ -791,7 +868,7 @@ def run(config: Mapping[str, Any], out: OutputDir, *, comm: MPI.Comm, quiet: boo
 
     p = config if isinstance(config, Params) else validate(config, SCHEMA)
     nm, rn, init = p.numerics, p.run, p.initial
-    start = time.perf_counter()
+    start, cpu = time.perf_counter(), time.process_time()
     with SceneRun("hopper", p, out, comm=comm, quiet=quiet, resume=resume) as srun:
         if srun.finished:
             return srun.data
@@ -847,48 +924,13 @@ def run(config: Mapping[str, Any], out: OutputDir, *, comm: MPI.Comm, quiet: boo
             bar.update(t=f"{stepper.t:.3f}")
 
         def on_output(k: int, t: float, stepper: TimeStepper) -> None:
-            label = _label(t)
-            record: dict[str, Any] = {}
-            z_mesh = sim._low_point(sim.domain)
-            area = sim.area()
-            state["descent"].append({"t": t, "z_c_mesh": z_mesh, "z_c": float(g.z_c(t)),
-                                     "area_mesh": area, "area": float(g.area(g.z_c(t)))})
-            sim.kinematics.set_surface(float(g.z_c(t)))
+            z_c = float(g.z_c(t))
+            state["descent"].append({"t": t, "z_c_mesh": sim.low_point(), "z_c": z_c,
+                                     "area_mesh": sim.area(), "area": float(g.area(z_c))})
+            sim.kinematics.set_surface(z_c)
             state["exchange"].append({"t": t, "identity": sim.kinematics.layer_flux().identity})
-            if t in maps:
-                columns, header = [], []
-                for height in rn.heights:
-                    if height * MM < float(g.z_c(t)):
-                        x, vals = sim.width_profile(height * MM, rn.line_points)
-                        columns += [x / MM, vals]
-                        header += [f"x_mm_{height:g}", f"abar_{height:g}"]
-                if p.outputs.profiles and columns:
-                    out.write_csv(f"profiles/width_t{label}.csv", header, np.column_stack(columns))
-                if p.outputs.figures:
-                    _map_figure(sim, out, t)
-                _save_npz(out, f"fields/state_t{label}.npz", sim.node_state())
-                if p.outputs.fields:
-                    with FieldWriter(comm, out.file(f"fields/abar_t{label}.bp"),
-                                     [sim.mean_function()], moving_mesh=False) as writer:
-                        writer.write(t)
-            if t in layers:
-                xt, zt, vals = sim.layer_map(81, 21)
-                record["layer_bottom"] = {"x": xt.tolist(), "abar": vals[0].tolist()}
-                if p.outputs.profiles:
-                    out.write_csv(f"layer/layer_t{label}.csv", ["x_tilde"] +
-                                  [f"abar_z{z:.3f}" for z in zt], np.column_stack([xt, vals.T]))
-                if p.outputs.figures:
-                    fig = new_figure(figsize=(6.0, 4.0))
-                    if comm.rank == 0:
-                        ax1, ax2 = fig.subplots(2, 1, sharex=True)
-                        art = ax1.pcolormesh(xt, zt, vals, shading="auto", cmap="viridis")
-                        fig.colorbar(art, ax=[ax1, ax2], label=f"mean size ({model.units})")
-                        ax1.set_ylabel("z~")
-                        ax2.plot(xt, vals[0])
-                        ax2.set_xlabel("x~")
-                        ax2.set_ylabel("mean size at z~ = 0")
-                    out.save_figure(f"layer/layer_t{label}.png", fig)
-            state["outputs"][label] = record
+            state["outputs"][_label(t)] = _time_outputs(sim, out, p, t, snapshot=t in maps,
+                                                        layer=t in layers)
             srun.flush(progress={"t": t, **stepper.counters})
 
         def get_state():
@@ -909,32 +951,7 @@ def run(config: Mapping[str, Any], out: OutputDir, *, comm: MPI.Comm, quiet: boo
         in_hopper = sim.problem.volumes()
         budget = ledger.relative_error(in_hopper)
         profile = discharge_profile(state["history"], model.values, ledger.initial)
-        psds = {}
-        for f in rn.fractions:
-            reached, comp = discharged_psd(profile, f)
-            density = comp if model.class_widths is None else comp / model.class_widths
-            psds[f"{f:g}"] = {"fraction": reached, "fractions": comp.tolist(),
-                              "pdf": density.tolist()}
-        if p.outputs.profiles:
-            out.write_csv("discharge.csv", ["t_s", "V_d_over_V_t", "a_d", "a_d_over_a_t"],
-                          np.column_stack([profile["t"], profile["fraction"], profile["a_d"],
-                                           profile["ratio"]]))
-            out.write_csv("psd.csv", ["value"] + [f"pdf_{k}" for k in psds],
-                          np.column_stack([model.values] + [v["pdf"] for v in psds.values()]))
-        if p.outputs.figures:
-            fig = new_figure(figsize=(8.0, 3.4))
-            if comm.rank == 0:
-                ax1, ax2 = fig.subplots(1, 2)
-                ax1.plot(profile["fraction"], profile["ratio"])
-                ax1.axhline(1.0, color="k", lw=0.5)
-                ax1.set_xlabel("V_d/V_t")
-                ax1.set_ylabel("a_d/a_t")
-                for v in psds.values():
-                    ax2.plot(model.values, v["pdf"], label=f"V_d/V_t = {v['fraction']:.2f}")
-                ax2.set_xlabel(f"size ({model.units})")
-                ax2.set_ylabel("discharged pdf")
-                ax2.legend(fontsize=7)
-            out.save_figure("discharge.png", fig)
+        psds = _discharge_outputs(sim, out, p, profile)
         remeshes = ledger.remeshes
         worst_budget = float(np.max(budget))
         srun.check_bounds(state["c_min"], state["c_max"])
@@ -962,6 +979,6 @@ def run(config: Mapping[str, Any], out: OutputDir, *, comm: MPI.Comm, quiet: boo
             concentration={"min": state["c_min"], "max": state["c_max"]},
             sum_drift=state["sum_drift"],
             outputs_written=state["outputs"],
-            timing={k: v for k, v in sim.timers.items()},
+            timing={**sim.timers, "cpu_s": time.process_time() - cpu},
         )
     return srun.data

@@ -113,7 +113,7 @@ def test_bulk_stream_function(bulk):
     scale = np.abs(ref).max(axis=0)
     # w = m/L exactly here; BulkVelocity.w interpolates m/L nodally (L varies in a converging row)
     assert np.max(np.abs(mine[:, 1] - ref[:, 1])) / scale[1] < 1e-3  # measured 3.6e-4
-    assert np.max(np.abs(mine[:, 0] - ref[:, 0])) / scale[0] < 0.03
+    assert np.max(np.abs(mine[:, 0] - ref[:, 0])) / scale[0] < 0.03  # measured 0.014 (O(h))
 
 
 @pytest.mark.parametrize("t", [0.0, 5.0, 6.0])

@@ -36,7 +36,8 @@ the structured mesh, ``xi = (x - x_w(z))/L(z)``. Then
 is piecewise quadratic in ``xi`` and linear in ``z`` inside each cell and is evaluated *exactly*
 from the nodal values of ``m`` (no quadrature error): ``psi_b = 0`` on the wall,
 ``psi_b(W/2, z) = Q/2`` to round-off (the bulk solve's exact section flux), ``w = -d psi_b/dx`` and
-``u = d psi_b/dz`` (= ``-b dw/dx`` up to the bulk scheme's O(h), tested).
+``u = d psi_b/dz`` (= ``-b dw/dx`` up to the bulk scheme's O(h): 1.4 % of max |u| on a
+10 mm bulk mesh, 0.85 % on 5 mm).
 
 **Layer** (:class:`DischargeKinematics`). The flowing layer is the band ``-delta <= z' <= 0``
 below the surface, ``z' = (x - W/2) sin(eta) + (z - z_c) cos(eta)`` the signed normal distance
@@ -59,7 +60,8 @@ layer flux, and in the co-moving frame of the surface ``q(xi) = B + dz_c/dt (x_s
 exchange of MOVING.md §3, ``dq/ds = u_r . n`` along the interface, bulk -> layer where
 ``w_r + u_r tan(eta) > 0`` (near the wall) and back where < 0 (near the centre); ``q`` returns to
 ``Q/2 - psi_b(centre) = 0`` at the centre line (the *exchange identity*, reported by
-:meth:`DischargeKinematics.layer_flux`).
+:meth:`DischargeKinematics.layer_flux`: |q(centre)|/max q = 2e-12 to 6e-12 over the seed's
+discharge, the bulk solve's exact section flux).
 
 Where the wall is vertical the lines of constant ``xi`` are verticals, and the horizontal velocity
 is exactly the seed's exponential profile ``u = u_s e^{k z'/delta}`` (app. G: ``u = 0.1 u_s`` at
@@ -67,8 +69,10 @@ is exactly the seed's exponential profile ``u = u_s e^{k z'/delta}`` (app. G: ``
 frame velocity ``(0, dz_c/dt)`` is vertical); so there the lab-frame and the co-moving
 constructions of psi are identical. Along an inclined wall the lines tilt towards the wall and
 the two constructions differ by ``dz_c/dt (x_s - x_i) (G - (1 + z'/delta))``; femseg uses the lab
-one (exact walls) and reports the ratio of the tangential frame velocity ``|dz_c/dt| sin(eta)``
-to the largest surface speed (:meth:`DischargeKinematics.frame_velocity_ratio`).
+one (exact walls). The tangential component of the frame velocity, ``|dz_c/dt| sin(eta)``, is
+what separates a lab-frame from a co-moving reading of a profile along the surface: measured
+against the largest surface speed (:meth:`DischargeKinematics.frame_velocity_ratio`, seed case)
+0.17 at t = 0, 0.10 at 3 s, 0.08 at 4.5 s (u_s = 0.25, 0.43, 0.56 m/s), 0.12 at 6 s.
 
 Shear rate and diffusion (eq. 5.5): in the layer ``gamma_dot = d u'/d z' = |B| G''(z')``
 (MOVING.md §2 with the layer flux), in the bulk the bulk solve's ``gamma_dot``;

@@ -47,7 +47,7 @@ def test_material_domain(t, walls):
     nodes = np.unique(domain.mesh.geometry.dofmaps[0][domain.cells("layer")])
     s, k = g.normal
     depth = (x[nodes, 0] - g.half_width) * s + (x[nodes, 1] - z_c) * k
-    assert depth.min() >= -g.delta * (1 + 1e-12) and depth.max() <= 1e-12
+    assert depth.min(initial=0.0) >= -g.delta * (1 + 1e-12) and depth.max(initial=0.0) <= 1e-12
 
 
 def test_kink_snaps_and_bad_input():

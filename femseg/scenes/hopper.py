@@ -37,7 +37,8 @@ kinematics. ``summary.json`` echoes the inputs with their units.
 Outputs (``out``): ``summary.json`` (budgets per species: initial = in hopper + discharged;
 remeshes with their volume defects; exchange identity; descent check; timings);
 ``maps/abar_t<t>.png`` (mean size over the whole hopper, reflected, fig. 5.2 middle row);
-``profiles/width_t<t>.csv`` (mean size across the width at fixed heights, fig. 5.2 bottom row);
+``profiles/width_t<t>.csv``/``.png`` (mean size across the width at fixed heights, the left
+half; the figure reflected: fig. 5.2 bottom row);
 ``layer/layer_t<t>.csv``/``.png`` (the flowing layer in (x~, z~) and its bottom, fig. 5.4);
 ``discharge.csv``/``.png`` (a_d/a_t against V_d/V_t, fig. 5.7); ``psd.csv``/``.png``
 (discharged distributions at V_d/V_t = 0, 0.5, 1, fig. 5.8); ``fields/state_t<t>.npz`` (node
@@ -790,6 +791,19 @@ def _time_outputs(sim: HopperDischarge, out: OutputDir, p: Params, t: float, *,
             out.write_csv(f"profiles/width_t{label}.csv", header, np.column_stack(columns))
         if p.outputs.figures:
             _map_figure(sim, out, t)
+            fig = new_figure(figsize=(5.0, 3.2))
+            if comm.rank == 0 and columns:
+                ax = fig.add_subplot()
+                W = g.hopper.W / MM
+                for k in range(0, len(columns), 2):
+                    x, v = columns[k], columns[k + 1]
+                    line, = ax.plot(x, v, label=header[k + 1].replace("abar_", "z = ") + " mm")
+                    ax.plot(W - x, v, color=line.get_color())
+                ax.set_xlabel("x (mm)")
+                ax.set_ylabel(f"mean size ({sim.model.units})")
+                ax.set_title(f"t = {t:g} s")
+                ax.legend(fontsize=7)
+            out.save_figure(f"profiles/width_t{label}.png", fig)
         _save_npz(out, f"fields/state_t{label}.npz", sim.node_state())
         if p.outputs.fields:
             with FieldWriter(comm, out.file(f"fields/abar_t{label}.bp"),

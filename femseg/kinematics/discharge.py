@@ -524,8 +524,9 @@ class DischargeKinematics:
     ``dz_c/dt = -(Q/2)/l(z_c)``. On the midpoint configuration of a step (Euler and
     Crank-Nicolson, :mod:`femseg.ale`) this *is* the mesh velocity of the surface nodes,
     ``(z_c^{n+1} - z_c^n)/dt``, exactly: ``A(z_c)`` is quadratic in ``z_c`` in each section, so its
-    secant is its slope at the midpoint (a step must not straddle the switch). The free surface is
-    then an exact discrete streamline of ``u - u_m``.
+    secant is its slope at the midpoint (a step that straddles the switch by ``e`` seconds is off
+    by a relative ``O(e/dt)``). The free surface is then an exact discrete streamline of
+    ``u - u_m``.
 
     Args:
         geometry: the descending V (``delta`` is the layer thickness).

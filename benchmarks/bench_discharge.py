@@ -20,8 +20,8 @@ Usage::
     mpirun -n 2 python benchmarks/bench_discharge.py --reference 3:7.5:0.005 \\
         --settings 10:25:0.04 6:15:0.02 4:10:0.01 --save /tmp/discharge_bench
 
-Each run's samples and summary are saved to ``--save/<setting>.npz``/``.json``; a setting whose
-files exist is not rerun (so the reference is computed once). ``--species`` changes the class
+Each run's results are saved to ``--save/<setting>.json`` (and its outputs to ``run_<setting>``); a
+setting whose file exists is not rerun (so the reference is computed once). ``--species`` changes the class
 width (``--d-alpha``); ``--quick`` runs two coarse settings of a 4-species mixture.
 """
 
@@ -101,11 +101,12 @@ def scene(setting: str, *, d_alpha: float, t_out: float) -> dict:
 
 def run_setting(setting: str, *, d_alpha: float, t_out: float, save: Path) -> dict:
     comm = MPI.COMM_WORLD
-    stem = save / setting.replace(":", "_")
-    if stem.with_suffix(".json").is_file():
-        return json.loads(stem.with_suffix(".json").read_text())
+    name = setting.replace(":", "_").replace(".", "p")
+    result_file = save / f"{name}.json"
+    if result_file.is_file():
+        return json.loads(result_file.read_text())
     params = validate(scene(setting, d_alpha=d_alpha, t_out=t_out), hopper.SCHEMA)
-    out = OutputDir.create(save / f"run_{setting.replace(':', '_')}", overwrite=True, comm=comm)
+    out = OutputDir.create(save / f"run_{name}", overwrite=True, comm=comm)
     timers = instrument()
     start, cpu = time.perf_counter(), time.process_time()
     try:
@@ -139,7 +140,7 @@ def run_setting(setting: str, *, d_alpha: float, t_out: float, save: Path) -> di
               "ratio": ratio.tolist(), "cost": cost,
               "field": str(out.path / "fields" / f"state_t{t_out:g}.npz")}
     if comm.rank == 0:
-        stem.with_suffix(".json").write_text(json.dumps(result, indent=1))
+        result_file.write_text(json.dumps(result, indent=1))
     return comm.bcast(result, root=0)
 
 

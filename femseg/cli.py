@@ -2,13 +2,21 @@
 
 Each subcommand is added by one ``_add_<name>(subparsers)`` function listed in
 :data:`SUBCOMMANDS`; it registers its arguments and sets ``handler`` (a function taking the parsed
-namespace and returning an exit status). Any :class:`~femseg.errors.FemsegError` is printed as
-``femseg: error: <message>`` on stderr with exit status 2 (argparse usage errors exit 2 too).
+namespace and returning an exit status).
+
+Exit statuses and messages (printed once, by rank 0, however many ranks run): 0 complete;
+2 bad input, ``femseg: error: <field>: <problem> (allowed: <range>)`` (argparse usage errors
+exit 2 too); 3 a run that failed its checks or whose solver failed, ``femseg: error: the run
+failed ...`` (outputs kept); 130 interrupted (Ctrl-C), with the command that resumes the run.
+An error on one rank ends every rank (:mod:`femseg.collective`). Any other exception is reported
+the same way with status 3; ``FEMSEG_TRACEBACK=1`` also prints its traceback.
 
 ``femseg params`` prints the segregation matrix S (eq. 3.3 or 3.12), kappa, Pe and L of the chute
-scaling, eq. (2.13), as JSON, e.g.::
+scaling, eq. (2.13), as JSON. Values accept what scene files accept: bare numbers in the file
+units (mm, mm^2/s, kg/m^3) or strings with units, e.g.::
 
     femseg params --sizes 2,3.2,5 --q 3400 --delta 22 --D 5.1
+    femseg params --sizes "2 mm,3.2 mm,0.5 cm" --q "3400 mm^2/s" --delta "2.2 cm" --D 5.1
     femseg params --densities 2500,5000 --d 3 --q 3400 --delta 22 --D 5.1
 """
 
@@ -18,26 +26,48 @@ import argparse
 import json
 import os
 import sys
+import traceback
 from collections.abc import Callable, Sequence
 
+from mpi4py import MPI
+
 from femseg import groups
+from femseg.collective import Settler, abort
+from femseg.collective import outcome_of as outcome_of_error
+from femseg.config import parse_value
 from femseg.errors import FemsegError, require_positive
 from femseg.run import add_run, add_sweep
 from femseg.segregation import DensitySegregation, SizeSegregation
 
 __all__ = ["main", "build_parser", "SUBCOMMANDS"]
 
+_VALUE_OPTIONS = ("--sizes", "--densities", "--d", "--q", "--delta", "--D", "--B", "--C-D")
+"""Options whose value may begin with '-' (``--densities -2500,5000`` is a value, then refused
+by its range check, not an unknown option)."""
 
-def _parse_list(field: str, text: str) -> list[float]:
-    """Parse ``"2,3.2,5"`` into floats, naming ``field`` on failure."""
+
+def _parse_list(field: str, text: str, units: str) -> list[float]:
+    """Parse ``"2,3.2,5"`` (or ``"2 mm, 0.32 cm"``) into numbers in ``units``."""
     items = [item.strip() for item in text.split(",")]
     if not text.strip() or any(not item for item in items):
         raise FemsegError(field, f"got {text!r}", "a comma-separated list of numbers, e.g. 2,3.2,5")
-    try:
-        return [float(item) for item in items]
-    except ValueError:
-        raise FemsegError(field, f"could not parse {text!r}",
-                          "a comma-separated list of numbers, e.g. 2,3.2,5") from None
+    return [parse_value(f"{field}[{k}]", item, units) for k, item in enumerate(items)]
+
+
+def _join_values(argv: Sequence[str]) -> list[str]:
+    """``["--densities", "-2500,5000"]`` -> ``["--densities=-2500,5000"]`` for argparse."""
+    out: list[str] = []
+    items = list(argv)
+    k = 0
+    while k < len(items):
+        if (items[k] in _VALUE_OPTIONS and k + 1 < len(items)
+                and items[k + 1].startswith("-") and not items[k + 1].startswith("--")):
+            out.append(f"{items[k]}={items[k + 1]}")
+            k += 2
+        else:
+            out.append(items[k])
+            k += 1
+    return out
 
 
 def _add_params(subparsers: argparse._SubParsersAction) -> None:
@@ -63,15 +93,15 @@ def _add_params(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _run_params(args: argparse.Namespace) -> int:
-    q = require_positive("q", args.q, units="mm^2/s")
-    delta = require_positive("delta", args.delta, units="mm")
-    D = require_positive("D", args.D, units="mm^2/s")
+    q = require_positive("q", parse_value("q", args.q, "mm^2/s"), units="mm^2/s")
+    delta = require_positive("delta", parse_value("delta", args.delta, "mm"), units="mm")
+    D = require_positive("D", parse_value("D", args.D, "mm^2/s"), units="mm^2/s")
     if args.sizes is not None:
         if args.C_D is not None or args.d is not None:
             raise FemsegError("C-D" if args.C_D is not None else "d",
                               "only applies to --densities", "--B with --sizes")
         field, units = "sizes", "mm"
-        values = _parse_list(field, args.sizes)
+        values = _parse_list(field, args.sizes, units)
         model = SizeSegregation(B=0.26 if args.B is None else args.B)
         constants = {"B": {"value": model.B, "units": "1"}}
     else:
@@ -80,8 +110,9 @@ def _run_params(args: argparse.Namespace) -> int:
         if args.d is None:
             raise FemsegError("d", "is required with --densities", "a diameter > 0 mm")
         field, units = "densities", "kg/m^3"
-        values = _parse_list(field, args.densities)
-        model = DensitySegregation(d=args.d, C_D=0.081 if args.C_D is None else args.C_D)
+        values = _parse_list(field, args.densities, units)
+        model = DensitySegregation(d=parse_value("d", args.d, "mm"),
+                                   C_D=0.081 if args.C_D is None else args.C_D)
         constants = {"C_D": {"value": model.C_D, "units": "1"},
                      "d": {"value": model.d, "units": "mm"}}
     if len(values) < 2:
@@ -109,7 +140,8 @@ def _run_params(args: argparse.Namespace) -> int:
         "L": groups.segregation_length(delta, S_ls),
         "L_units": "mm",
     }
-    print(json.dumps(report, indent=2))
+    if MPI.COMM_WORLD.rank == 0:
+        print(json.dumps(report, indent=2))
     return 0
 
 
@@ -118,7 +150,12 @@ SUBCOMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [_add_params, 
 
 
 class _Parser(argparse.ArgumentParser):
-    """Argument parser whose usage errors read ``femseg: error: ...`` for every subcommand."""
+    """Argument parser whose usage errors read ``femseg: error: ...`` for every subcommand,
+    printed by rank 0 only."""
+
+    def _print_message(self, message: str, file=None) -> None:  # type: ignore[override]
+        if MPI.COMM_WORLD.rank == 0:
+            super()._print_message(message, file)
 
     def error(self, message: str) -> None:  # type: ignore[override]
         self.print_usage(sys.stderr)
@@ -139,17 +176,33 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Run the ``femseg`` command line; return the exit status (0 ok, 2 bad input)."""
+    """Run the ``femseg`` command line; return the exit status (0, 2, 3 or 130, see above)."""
     parser = build_parser()
     try:
-        args = parser.parse_args(argv)
+        args = parser.parse_args(_join_values(sys.argv[1:] if argv is None else argv))
     except SystemExit as exc:  # argparse usage errors (status 2) and --help (status 0)
         return int(exc.code or 0)
+    world = MPI.COMM_WORLD
+    settler = Settler(world)
+    error: BaseException | None = None
+    status = 0
     try:
-        return int(args.handler(args))
-    except FemsegError as exc:
-        print(f"femseg: error: {exc}", file=sys.stderr)
-        return 2
+        status = int(args.handler(args))
     except BrokenPipeError:  # output piped into e.g. `head`, which closed early
         sys.stdout = open(os.devnull, "w")  # noqa: SIM115  (silence the flush at exit)
-        return 0
+    except (Exception, KeyboardInterrupt) as err:
+        error = err
+    outcomes = settler.settle(error)
+    if outcomes is None:
+        abort(outcome_of_error(error, world.rank))
+    settler.free()
+    errors = [o for o in outcomes if o is not None]
+    if not errors:
+        return status
+    primary = next((o for o in errors if o.kind == "interrupted"), errors[0])
+    if error is not None and os.environ.get("FEMSEG_TRACEBACK"):
+        traceback.print_exception(error)
+    if world.rank == 0:
+        label = "interrupted" if primary.kind == "interrupted" else "error"
+        print(f"femseg: {label}: {primary.message}", file=sys.stderr, flush=True)
+    return primary.status

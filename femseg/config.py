@@ -1,11 +1,21 @@
 """Scene files: a small declarative schema, unit conversion and validation.
 
-A scene is a TOML file whose top-level ``scene = "chute"`` key selects a schema registered by a
-scene module (:func:`register_schema`). Every value is checked against its :class:`Field` before
-any mesh is built; errors are :class:`~femseg.errors.FemsegError` naming the dotted key path
-(``mixture.sizes[2]``, ``numerics.n_cells``). Files are parsed with :mod:`tomllib` only: no value
-is ever evaluated as code, and strings with units (``"22 mm"``) are parsed by a regular expression
-and a fixed unit table.
+A scene is a TOML file whose top-level ``scene = "chute"`` key selects a scene module through
+:data:`SCENE_MODULES` (kind -> module name, so the valid kinds are known without importing
+DOLFINx); the module registers its schema at import (:func:`register_schema`). Every value is
+checked against its :class:`Field` before any mesh is built; errors are
+:class:`~femseg.errors.FemsegError` naming the dotted key path (``mixture.sizes[2]``,
+``numerics.n_cells``). Files are parsed with :mod:`tomllib` only: no value is ever evaluated as
+code, and strings with units (``"22 mm"``) are parsed by a regular expression and a fixed unit
+table.
+
+One unit system (SPEC section 8). A bare number in a scene file is in the *file unit* of its
+dimension (:data:`FILE_UNITS`): every length is mm, flow rates and diffusivities mm^2/s,
+velocities mm/s, densities kg/m^3, angles deg, times s, rates 1/s. A string with a unit
+(``"0.69 m"``) is converted. A :class:`Field`'s ``units`` is the unit the *scene* receives the
+value in (its internal unit, e.g. ``"m"``): bare file numbers are converted to it, and its
+``default``, ``lo`` and ``hi`` are given in it; messages and :meth:`Field.describe` speak in
+file units. ``heap.W = 690`` is therefore 690 mm whatever unit the heap scene computes in.
 
 Example::
 
@@ -23,6 +33,7 @@ from __future__ import annotations
 
 import difflib
 import importlib
+import importlib.util
 import math
 import re
 import tomllib
@@ -34,17 +45,27 @@ from typing import Any
 from femseg.errors import FemsegError, require_choice, require_finite, require_int, require_range
 
 __all__ = [
+    "FILE_UNITS",
     "OUTPUTS",
+    "SCENE_MODULES",
     "TABLE",
     "UNITS",
     "Field",
     "Params",
     "Section",
+    "defaulted_keys",
+    "key_path",
     "load_scene",
     "parse_quantity",
+    "parse_value",
+    "register_scene",
     "register_schema",
     "registered_kinds",
+    "scene_kinds",
+    "scene_module_name",
+    "schema_of",
     "to_jsonable",
+    "units_of",
     "validate",
 ]
 
@@ -77,7 +98,19 @@ UNITS: dict[str, tuple[str, float]] = {
     "rad": ("angle", 1.0),
     "deg": ("angle", math.pi / 180.0),
 }
+FILE_UNITS: dict[str, str] = {
+    "length": "mm",
+    "area/time": "mm^2/s",
+    "velocity": "mm/s",
+    "density": "kg/m^3",
+    "rate": "1/s",
+    "time": "s",
+    "angle": "deg",
+}
+"""The unit of a bare number in a scene file, per dimension (SPEC section 8)."""
+
 _UNIT_KEYS = {symbol.replace("^", ""): symbol for symbol in UNITS}
+_NAME = re.compile(r"^[A-Za-z][A-Za-z0-9_]*$")
 _QUANTITY = re.compile(r"^\s*([+-]?(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?)\s*(\S.*?)\s*$")
 _SCALAR_KINDS = (float, int, str, bool)
 _LIST_KINDS = (list[float], list[int], list[str])
@@ -113,6 +146,29 @@ def parse_quantity(path: str, text: str, units: str) -> float:
     return require_finite(path, match.group(1)) * (UNITS[symbol][1] / target)
 
 
+def file_unit(units: str) -> str:
+    """The scene-file unit of the dimension of ``units`` (``"m"`` -> ``"mm"``)."""
+    return FILE_UNITS[UNITS[units][0]]
+
+
+def parse_value(path: str, text: str | float, units: str) -> float:
+    """A number in the file unit of ``units`` from a bare number or a string with a unit.
+
+    ``parse_value("delta", "2.2 cm", "mm") == 22.0``; ``parse_value("delta", "22", "mm") == 22.0``.
+    Used for command-line values, which accept what scene files accept.
+
+    Raises:
+        FemsegError: naming ``path``, for text that is neither.
+    """
+    unit = file_unit(units)
+    if isinstance(text, str):
+        try:
+            return require_finite(path, float(text))
+        except ValueError:
+            return parse_quantity(path, text, unit)
+    return require_finite(path, text)
+
+
 @dataclass(frozen=True)
 class Field:
     """One scene-file key and the rule that validates it.
@@ -126,8 +182,10 @@ class Field:
             An absent optional key without a default validates to ``None``.
         lo, hi, lo_open, hi_open: numeric bounds, in ``units``.
         choices: allowed strings for ``str`` / ``list[str]`` fields.
-        units: declared unit of a number (a key of :data:`UNITS`, e.g. ``"mm"``); such fields
-            also accept strings like ``"2.2 cm"``, converted to ``units``.
+        units: the unit the scene receives the number in (a key of :data:`UNITS`, e.g.
+            ``"mm"``). In the file a bare number is in the file unit of its dimension
+            (:data:`FILE_UNITS`: lengths mm) and a string such as ``"2.2 cm"`` is converted;
+            ``default``, ``lo`` and ``hi`` are in ``units``.
         length: exact list length, if fixed.
         doc: one-line description, shown when a required key is missing.
     """
@@ -147,6 +205,9 @@ class Field:
     doc: str = ""
 
     def __post_init__(self) -> None:
+        if not isinstance(self.name, str) or not _NAME.match(self.name):
+            raise TypeError(f"Field {self.name!r}: names are letters, digits and underscores, "
+                            "starting with a letter")
         if self.kind not in (*_SCALAR_KINDS, *_LIST_KINDS, TABLE):
             raise TypeError(f"Field {self.name!r}: unsupported kind {self.kind!r}")
         if self.units and self.units not in UNITS:
@@ -156,25 +217,38 @@ class Field:
         if self.required is None:
             object.__setattr__(self, "required", self.default is _MISSING)
         if self.default is not _MISSING and self.default is not None:
-            self.check(self.default, self.name)  # a schema bug surfaces at import time
+            self.check(self.default, self.name, given=False)  # schema bugs surface at import
+
+    @property
+    def _ratio(self) -> float:
+        """File-unit numbers per ``units`` number (1000 for ``"m"``; 1 without units)."""
+        if not self.units:
+            return 1.0
+        return UNITS[self.units][1] / UNITS[file_unit(self.units)][1]
+
+    def _file_bounds(self) -> tuple[float | None, float | None]:
+        lo = None if self.lo is None else self.lo * self._ratio
+        hi = None if self.hi is None else self.hi * self._ratio
+        return lo, hi
 
     def describe(self) -> str:
         """Short text of what the field accepts, e.g. ``"list[float] in mm; (0, inf)"``."""
         kind = self.kind if isinstance(self.kind, str) else getattr(self.kind, "__name__", "")
         text = str(self.kind) if self.kind in _LIST_KINDS else kind
         if self.units:
-            text += f" in {self.units}"
+            text += f" in {self.units if self._ratio == 1.0 else file_unit(self.units)}"
         if self.lo is not None or self.hi is not None:
+            lo_f, hi_f = self._file_bounds()
             left = "(" if self.lo_open or self.lo is None else "["
             right = ")" if self.hi_open or self.hi is None else "]"
-            lo = "-inf" if self.lo is None else f"{self.lo:g}"
-            hi = "inf" if self.hi is None else f"{self.hi:g}"
+            lo = "-inf" if lo_f is None else f"{lo_f:g}"
+            hi = "inf" if hi_f is None else f"{hi_f:g}"
             text += f"; {left}{lo}, {hi}{right}"
         if self.choices:
             text += "; one of " + ", ".join(self.choices)
         return f"{text} ({self.doc})" if self.doc else text
 
-    def _scalar(self, value: Any, path: str, kind: type) -> Any:
+    def _scalar(self, value: Any, path: str, kind: type, given: bool) -> Any:
         if kind is bool:
             if not isinstance(value, bool):
                 raise FemsegError(path, f"expected true or false, got {value!r}", "a boolean")
@@ -183,27 +257,30 @@ class Field:
             if not isinstance(value, str):
                 raise FemsegError(path, f"expected a string, got {value!r}", "a string")
             return value if self.choices is None else require_choice(path, value, self.choices)
-        if isinstance(value, str) and self.units:
-            value = parse_quantity(path, value, self.units)
+        if isinstance(value, str) and self.units and given:
+            value = parse_quantity(path, value, file_unit(self.units))
         elif isinstance(value, bool) or not isinstance(value, int | float):
-            allowed = f"a number in {self.units}" if self.units else "a number"
+            allowed = f"a number in {file_unit(self.units)}" if self.units else "a number"
+            if self.units and self._ratio == 1.0:
+                allowed = f"a number in {self.units}"
             raise FemsegError(path, f"expected a number, got {value!r}", allowed)
         if kind is int:
             return require_int(path, value, self.lo, self.hi)
-        return require_range(
-            path,
-            value,
-            self.lo,
-            self.hi,
-            lo_open=self.lo_open,
-            hi_open=self.hi_open,
-            units=self.units,
-        )
+        if not given or self._ratio == 1.0:
+            return require_range(path, value, self.lo, self.hi, lo_open=self.lo_open,
+                                 hi_open=self.hi_open, units=self.units)
+        lo, hi = self._file_bounds()
+        value = require_range(path, value, lo, hi, lo_open=self.lo_open, hi_open=self.hi_open,
+                              units=file_unit(self.units))
+        return value / self._ratio
 
-    def check(self, value: Any, path: str) -> Any:
-        """Return ``value`` validated and converted (lists become tuples); raise naming ``path``."""
+    def check(self, value: Any, path: str, *, given: bool = True) -> Any:
+        """Return ``value`` validated and converted (lists become tuples); raise naming ``path``.
+
+        ``given=False`` checks a schema default (a number already in ``units``).
+        """
         if self.kind in _SCALAR_KINDS:
-            return self._scalar(value, path, self.kind)
+            return self._scalar(value, path, self.kind, given)
         if self.kind == TABLE:
             return _check_table(value, path)
         if not isinstance(value, list | tuple):
@@ -213,7 +290,8 @@ class Field:
         if self.length is not None and len(value) != self.length:
             raise FemsegError(path, f"got {len(value)} entries", f"exactly {self.length} entries")
         (item_kind,) = self.kind.__args__
-        return tuple(self._scalar(v, f"{path}[{k}]", item_kind) for k, v in enumerate(value))
+        return tuple(self._scalar(v, f"{path}[{k}]", item_kind, given)
+                     for k, v in enumerate(value))
 
 
 def _check_table(value: Any, path: str) -> Params:
@@ -258,6 +336,9 @@ class Section:
         many: bool = False,
         doc: str = "",
     ) -> None:
+        if not _NAME.match(name):
+            raise TypeError(f"Section {name!r}: names are letters, digits and underscores, "
+                            "starting with a letter")
         names = [entry.name for entry in entries]
         duplicates = {n for n in names if names.count(n) > 1}
         if duplicates:
@@ -273,15 +354,20 @@ class Section:
 class Params(Mapping[str, Any]):
     """Validated, read-only scene parameters: a mapping that also allows attribute access.
 
-    ``params.numerics.n_cells`` and ``params["numerics"]["n_cells"]`` are the same value. The
-    dotted ``path`` of the table is kept for error messages raised later by scene code.
+    ``params.numerics.n_cells`` and ``params["numerics"]["n_cells"]`` are the same value; every
+    key is reachable as an attribute (``params.numerics.path`` is the key ``path``) except the
+    mapping methods ``get``, ``items``, ``keys`` and ``values``, which need item access. The
+    table's own dotted key path, kept for messages raised later by scene code, is
+    :func:`key_path`; the keys filled in from schema defaults are :func:`defaulted_keys`.
     """
 
-    __slots__ = ("_data", "path")
+    __slots__ = ("_data", "_key_path", "_defaulted")
 
-    def __init__(self, data: Mapping[str, Any], path: str = "") -> None:
+    def __init__(self, data: Mapping[str, Any], path: str = "",
+                 defaulted: frozenset[str] = frozenset()) -> None:
         object.__setattr__(self, "_data", dict(data))
-        object.__setattr__(self, "path", path)
+        object.__setattr__(self, "_key_path", path)
+        object.__setattr__(self, "_defaulted", frozenset(defaulted))
 
     def __getitem__(self, key: str) -> Any:
         return self._data[key]
@@ -296,7 +382,7 @@ class Params(Mapping[str, Any]):
         try:
             return self._data[key]
         except KeyError:
-            raise AttributeError(f"{self.path or 'scene'} has no key {key!r}") from None
+            raise AttributeError(f"{self._key_path or 'scene'} has no key {key!r}") from None
 
     def __setattr__(self, key: str, value: Any) -> None:
         raise AttributeError("Params are read-only")
@@ -304,8 +390,29 @@ class Params(Mapping[str, Any]):
     def __repr__(self) -> str:
         return f"Params({self._data!r})"
 
-    def __reduce__(self) -> tuple[type, tuple[dict[str, Any], str]]:
-        return (Params, (self._data, self.path))  # picklable: sent between ranks by sweeps
+    def __reduce__(self) -> tuple[type, tuple[dict[str, Any], str, frozenset[str]]]:
+        # picklable: sent between ranks by sweeps
+        return (Params, (self._data, self._key_path, self._defaulted))
+
+
+def key_path(params: Params) -> str:
+    """The dotted key path of a validated table inside its scene file (``""`` at top level)."""
+    return params._key_path
+
+
+def defaulted_keys(params: Params) -> list[str]:
+    """Dotted key paths whose value came from the schema's default, not from the file."""
+    out = []
+    for key, value in params.items():
+        path = _join(key_path(params), key)
+        if key in params._defaulted:
+            out.append(path)
+        if isinstance(value, Params):
+            out += defaulted_keys(value)
+        elif isinstance(value, tuple) and value and isinstance(value[0], Params):
+            for item in value:
+                out += defaulted_keys(item)
+    return out
 
 
 def _join(path: str, key: str) -> str:
@@ -338,6 +445,7 @@ def validate(raw: Mapping[str, Any], schema: Section, *, path: str = "") -> Para
             hint = f"; did you mean {close[0]!r}?" if close else ""
             raise FemsegError(_join(path, key), f"unknown key{hint}", "one of " + ", ".join(known))
     out: dict[str, Any] = {}
+    defaulted = set()
     for entry in schema.entries:
         sub = _join(path, entry.name)
         if isinstance(entry, Section):
@@ -346,9 +454,12 @@ def validate(raw: Mapping[str, Any], schema: Section, *, path: str = "") -> Para
             out[entry.name] = entry.check(raw[entry.name], sub)
         elif entry.required:
             raise FemsegError(sub, "missing required key", entry.describe())
+        elif entry.default is _MISSING:
+            out[entry.name] = None
         else:
-            out[entry.name] = None if entry.default is _MISSING else entry.check(entry.default, sub)
-    return Params(out, path)
+            out[entry.name] = entry.check(entry.default, sub, given=False)
+            defaulted.add(entry.name)
+    return Params(out, path, frozenset(defaulted))
 
 
 def _validate_section(value: Any, section: Section, path: str) -> Any:
@@ -373,7 +484,58 @@ OUTPUTS = Section(
 )
 """Standard ``[outputs]`` section; scene schemas may include it as an entry."""
 
+SCENE_MODULES: dict[str, str] = {
+    "chute": "femseg.scenes.chute",
+    "heap": "femseg.scenes.heap",
+    "tumbler": "femseg.scenes.tumbler",
+    "hopper_kinematics": "femseg.scenes.hopper_kinematics",
+    "modulated_heap": "femseg.scenes.modulated_heap",
+    "hopper": "femseg.scenes.hopper",
+}
+"""Scene kind -> module that registers its schema and defines ``run`` (:func:`register_scene`).
+Only kinds whose module is installed are offered (:func:`scene_kinds`)."""
+
 _SCHEMAS: dict[str, Section] = {}
+
+
+def register_scene(kind: str, module: str) -> None:
+    """Make ``scene = "<kind>"`` load ``module`` (a plug-in scene outside femseg.scenes)."""
+    if not isinstance(kind, str) or not _NAME.match(kind):
+        raise ValueError(f"scene kind {kind!r}: letters, digits and underscores")
+    SCENE_MODULES[kind] = module
+
+
+def scene_module_name(kind: str) -> str | None:
+    """The module of scene ``kind`` if it is known and installed, else ``None``."""
+    name = SCENE_MODULES.get(kind) if isinstance(kind, str) else None
+    if name is None:
+        return None
+    try:
+        return name if importlib.util.find_spec(name) is not None else None
+    except ModuleNotFoundError:
+        return None
+
+
+def scene_kinds() -> list[str]:
+    """Every valid scene kind: installed modules of :data:`SCENE_MODULES` and registered schemas
+    (found without importing any scene module, so without DOLFINx)."""
+    return sorted({k for k in SCENE_MODULES if scene_module_name(k)} | set(_SCHEMAS))
+
+
+def schema_of(kind: str) -> Section:
+    """The schema of scene ``kind``, importing its module if needed.
+
+    Raises:
+        FemsegError: ``scene``, listing the valid kinds, if there is no such scene.
+    """
+    if kind not in _SCHEMAS and isinstance(kind, str):
+        module = scene_module_name(kind)
+        if module is not None:
+            importlib.import_module(module)
+    if not isinstance(kind, str) or kind not in _SCHEMAS:
+        raise FemsegError("scene", f"unknown scene kind {kind!r}",
+                          "one of " + (", ".join(scene_kinds()) or "(none installed)"))
+    return _SCHEMAS[kind]
 
 
 def register_schema(kind: str, schema: Section) -> None:
@@ -393,10 +555,10 @@ def registered_kinds() -> list[str]:
 
 
 def load_scene(path: str | Path) -> tuple[str, Params]:
-    """Read and validate a scene file.
+    """Read and validate a scene file (works in any program, not only the CLI).
 
-    The top-level key ``scene`` picks the schema; ``femseg.scenes`` is imported first so that
-    scene modules it imports have registered theirs.
+    The top-level key ``scene`` picks the schema; its module (:data:`SCENE_MODULES`) is imported
+    to register it.
 
     Args:
         path: the TOML file.
@@ -415,14 +577,27 @@ def load_scene(path: str | Path) -> tuple[str, Params]:
         raise FemsegError("scene", f"cannot read {str(path)!r}: {err.strerror}") from None
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as err:
         raise FemsegError("scene", f"{str(path)!r} is not valid TOML: {err}") from None
-    importlib.import_module("femseg.scenes")
-    kinds = ", ".join(registered_kinds()) or "(none registered)"
     if "scene" not in raw:
-        raise FemsegError("scene", "missing required top-level key", "one of " + kinds)
+        kinds = ", ".join(scene_kinds()) or "(none installed)"
+        raise FemsegError("scene", 'missing required top-level key scene = "<kind>"',
+                          "one of " + kinds)
     kind = raw.pop("scene")
-    if not isinstance(kind, str) or kind not in _SCHEMAS:
-        raise FemsegError("scene", f"unknown scene kind {kind!r}", "one of " + kinds)
-    return kind, validate(raw, _SCHEMAS[kind])
+    return kind, validate(raw, schema_of(kind))
+
+
+def units_of(schema: Section, path: str = "") -> dict[str, str]:
+    """Dotted key path -> the unit its validated value is in, for every field with a unit.
+
+    Keys of arrays of tables (``many``) read ``data[].r``.
+    """
+    out: dict[str, str] = {}
+    for entry in schema.entries:
+        sub = _join(path, entry.name)
+        if isinstance(entry, Section):
+            out.update(units_of(entry, f"{sub}[]" if entry.many else sub))
+        elif entry.units:
+            out[sub] = entry.units
+    return out
 
 
 def to_jsonable(value: Any) -> Any:

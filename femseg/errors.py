@@ -1,8 +1,12 @@
-"""User-facing validation errors.
+"""User-facing errors and the exit statuses of a run.
 
 Every invalid input is reported as a :class:`FemsegError` that names the offending field (a dotted
 key path for scene files, e.g. ``mixture.sizes``) and the allowed range, so that a user never sees
-a PETSc or UFL traceback for a bad parameter. The CLI prints ``str(error)`` and exits with status 2.
+a PETSc or UFL traceback for a bad parameter. A run that started but whose results failed a check
+(bounds, sum-c drift, budgets) or whose solver failed ends with :class:`RunFailed`; Ctrl-C ends it
+with :class:`RunInterrupted`. The CLI prints ``str(error)`` once (rank 0) and exits with
+:data:`EXIT_BAD_INPUT` (2), :data:`EXIT_FAILED` (3) or :data:`EXIT_INTERRUPTED` (130)
+(:func:`exit_status`).
 """
 
 from __future__ import annotations
@@ -10,6 +14,12 @@ from __future__ import annotations
 import math
 from collections.abc import Iterable, Sequence
 from typing import Any
+
+
+EXIT_OK = 0
+EXIT_BAD_INPUT = 2
+EXIT_FAILED = 3
+EXIT_INTERRUPTED = 130
 
 
 class FemsegError(ValueError):
@@ -27,6 +37,48 @@ class FemsegError(ValueError):
         if allowed:
             text += f" (allowed: {allowed})"
         super().__init__(text)
+
+
+class RunFailed(RuntimeError):
+    """A run that started but did not produce trustworthy results (exit status 3).
+
+    Raised on every rank of the run when a check failed (the message names the check, its value,
+    its limit and what to change) or when the run itself failed (a solver, a write, any error
+    after the run started). The run's outputs are kept and ``summary.json`` says ``"failed"``.
+
+    Attributes:
+        checks: names of the failed checks (empty for a solver or other failure).
+        hint: what to change, if known.
+    """
+
+    def __init__(self, message: str, *, checks: tuple[str, ...] = (), hint: str = "") -> None:
+        self.checks = tuple(checks)
+        self.hint = hint
+        super().__init__(message)
+
+
+class RunInterrupted(KeyboardInterrupt):
+    """A run stopped by Ctrl-C (SIGINT) or SIGTERM (exit status 130); outputs so far are kept."""
+
+
+def exit_status(error: BaseException | None) -> int:
+    """Exit status of a command that ended with ``error`` (``None``: success).
+
+    0 complete, 2 bad input (:class:`FemsegError`), 3 failed checks / solver or any other failure
+    (:class:`RunFailed`), 130 interrupted (:class:`KeyboardInterrupt`).
+    """
+    if error is None:
+        return EXIT_OK
+    if isinstance(error, KeyboardInterrupt):
+        return EXIT_INTERRUPTED
+    if isinstance(error, FemsegError):
+        return EXIT_BAD_INPUT
+    return EXIT_FAILED
+
+
+def format_values(values: Iterable[Any]) -> str:
+    """Plain text of numbers for messages, ``[0.5, 0.25]`` (never ``[np.float64(0.5), ...]``)."""
+    return "[" + ", ".join(f"{float(v):g}" for v in values) + "]"
 
 
 def _fmt(value: float) -> str:

@@ -39,6 +39,7 @@ from femseg.errors import (
     require_positive,
     require_range,
 )
+from femseg.segregation import require_distinct
 
 __all__ = [
     "Mixture",
@@ -77,7 +78,7 @@ class Mixture:
 
     Attributes:
         property: ``"size"`` (values in mm) or ``"density"`` (values in kg/m^3).
-        values: (n,) species property values, all > 0.
+        values: (n,) species property values, all > 0 and distinct.
         fractions: (n,) volume fractions, >= 0, summing to 1.
         d0: reference value for a~ = a/d0 (mm or kg/m^3), or ``None``.
         bounds: (n+1,) class edges (same units as ``values``) if built from classes, else ``None``.
@@ -95,6 +96,7 @@ class Mixture:
         self.values = _as_vector("values", self.values)
         for k, v in enumerate(self.values):
             require_positive(f"values[{k}]", v, units=units)
+        require_distinct("values", self.values, units)
         self.fractions = _as_vector("fractions", self.fractions)
         if self.fractions.size != self.values.size:
             raise FemsegError("fractions", f"got {self.fractions.size} for "

@@ -1,11 +1,16 @@
 """Scene dispatcher and the ``femseg run`` / ``femseg sweep`` subcommands.
 
-Scene contract: a module ``femseg.scenes.<kind>`` registers its schema at import
-(:func:`femseg.config.register_schema`) and exposes
+Scene contract: the module of scene ``kind`` (:data:`femseg.config.SCENE_MODULES`) registers its
+schema at import (:func:`femseg.config.register_schema`) and exposes
 ``run(config, out, *, comm, quiet=False, resume=False) -> dict`` that writes ``summary.json`` and
-its other outputs into the :class:`~femseg.output.OutputDir` ``out``. :func:`run_scene` reads the
-TOML's top-level ``scene = "<kind>"``, imports the module, validates the file, creates the output
-directory (default ``runs/<scene-file-stem>``) and calls ``run``.
+its other outputs into the :class:`~femseg.output.OutputDir` ``out`` through one
+:class:`femseg.scenes.base.SceneRun`. :func:`run_scene` reads the TOML's top-level
+``scene = "<kind>"``, validates the file (an unknown kind lists the valid ones), and only then
+creates and locks the output directory (default ``runs/<scene-file-stem>``) and calls ``run``.
+A bad input raised by the scene before it wrote anything leaves no directory behind.
+
+Exit statuses of the commands (:func:`femseg.errors.exit_status`): 0 complete, 2 bad input, 3 a
+run that failed its checks or whose solver failed, 130 interrupted.
 
 A sweep file is a scene file plus a ``[sweep]`` table whose keys are dotted parameter paths
 (quoted TOML keys) mapped to lists of values; the cases are the Cartesian product (first key
@@ -30,7 +35,7 @@ import argparse
 import copy
 import importlib
 import itertools
-import re
+import json
 import tomllib
 from collections.abc import Mapping
 from pathlib import Path
@@ -38,16 +43,19 @@ from typing import TYPE_CHECKING, Any
 
 from mpi4py import MPI
 
-from femseg.config import Params, load_scene, to_jsonable, validate
-from femseg.errors import FemsegError
+from femseg.config import (
+    Params, load_scene, scene_kinds, scene_module_name, schema_of, to_jsonable, validate,
+)
+from femseg.errors import FemsegError, RunFailed
 
 if TYPE_CHECKING:  # femseg.output imports DOLFINx: loaded only when a scene runs
     from femseg.output import OutputDir
 
-__all__ = ["add_run", "add_sweep", "expand_sweep", "run_scene", "run_sweep",
+__all__ = ["PRODUCER", "add_run", "add_sweep", "expand_sweep", "run_scene", "run_sweep",
            "run_sweep_table", "scene_module"]
 
-_KIND = re.compile(r"^[a-z][a-z0-9_]*$")
+PRODUCER = "femseg run"
+"""Producer recorded in the lock of the directories ``femseg run`` and ``femseg sweep`` write."""
 
 
 def _read_toml(path: Path) -> dict[str, Any]:
@@ -60,15 +68,16 @@ def _read_toml(path: Path) -> dict[str, Any]:
 
 
 def scene_module(kind: Any):
-    """Import ``femseg.scenes.<kind>`` (registering its schema); None if there is no such module."""
-    if not isinstance(kind, str) or not _KIND.match(kind):
-        return None
-    try:
-        return importlib.import_module(f"femseg.scenes.{kind}")
-    except ModuleNotFoundError as err:
-        if err.name == f"femseg.scenes.{kind}":
-            return None
-        raise
+    """The module of scene ``kind`` (imported, so its schema is registered).
+
+    Raises:
+        FemsegError: ``scene``, listing the valid kinds, if no module provides ``kind``.
+    """
+    name = scene_module_name(kind)
+    if name is None:
+        raise FemsegError("scene", f"unknown scene kind {kind!r}",
+                          "one of " + (", ".join(scene_kinds()) or "(none installed)"))
+    return importlib.import_module(name)
 
 
 def _output_dir(path: Path, out: str | Path | None, *, overwrite: bool, resume: bool,
@@ -77,8 +86,11 @@ def _output_dir(path: Path, out: str | Path | None, *, overwrite: bool, resume: 
 
     target = Path(out) if out is not None else Path("runs") / path.stem
     if resume and target.is_dir() and (target / "summary.json").is_file():
-        return OutputDir(target.absolute(), comm)
-    return OutputDir.create(target, overwrite=overwrite, comm=comm)
+        directory = OutputDir.open(target, comm=comm, producer=PRODUCER)
+    else:
+        directory = OutputDir.create(target, overwrite=overwrite, comm=comm, producer=PRODUCER)
+    directory.resume_command = f"femseg run {path} --out {directory.path} --resume"
+    return directory
 
 
 def run_scene(path: str | Path, *, out: str | Path | None = None, overwrite: bool = False,
@@ -86,16 +98,26 @@ def run_scene(path: str | Path, *, out: str | Path | None = None, overwrite: boo
               comm: MPI.Comm = MPI.COMM_WORLD) -> tuple[OutputDir, dict]:
     """Validate and run one scene file; returns ``(output directory, summary)``.
 
+    The directory is created only after the file validated, and removed again if the scene
+    rejects its input before writing any output.
+
     Raises:
         FemsegError: unreadable/invalid file, unknown scene kind, refused output directory, or
-            any error of the scene itself.
+            bad input found by the scene.
+        RunFailed: the run failed its checks or its solver failed (outputs kept).
+        KeyboardInterrupt: the run was interrupted (outputs kept; continue with ``resume``).
     """
     path = Path(path)
-    scene_module(_read_toml(path).get("scene"))
     kind, params = load_scene(path)
     module = scene_module(kind)
     target = _output_dir(path, out, overwrite=overwrite, resume=resume, comm=comm)
-    summary = module.run(params, target, comm=comm, quiet=quiet, resume=resume)
+    try:
+        summary = module.run(params, target, comm=comm, quiet=quiet, resume=resume)
+    except FemsegError:
+        target.discard_if_unused()
+        raise
+    finally:
+        target.release()
     return target, summary
 
 
@@ -126,9 +148,10 @@ def expand_sweep(raw: Mapping[str, Any]) -> tuple[str, list[dict[str, Any]], lis
         if not isinstance(values, list) or not values:
             raise FemsegError(f"sweep.{key}", f"expected a non-empty list, got {values!r}",
                               "a list of values")
-    module = scene_module(raw.get("scene"))
-    if module is None:
-        raise FemsegError("scene", f"unknown scene kind {raw.get('scene')!r}", "a scene module")
+    if "scene" not in raw:
+        raise FemsegError("scene", 'missing required top-level key scene = "<kind>"',
+                          "one of " + (", ".join(scene_kinds()) or "(none installed)"))
+    schema = schema_of(raw["scene"])
     kind = raw.pop("scene")
     keys = list(sweep)
     cases, params = [], []
@@ -138,7 +161,7 @@ def expand_sweep(raw: Mapping[str, Any]) -> tuple[str, list[dict[str, Any]], lis
         for key, value in case.items():
             _set_path(table, key, value)
         try:
-            params.append(validate(table, module.SCHEMA))
+            params.append(validate(table, schema))
         except FemsegError as err:
             swept = next((k for k in keys if err.field.startswith(k)), None)
             if swept is None:
@@ -160,29 +183,47 @@ def run_sweep(path: str | Path, *, out: str | Path | None = None, overwrite: boo
 def run_sweep_table(raw: Mapping[str, Any], *, out: str | Path, overwrite: bool = False,
                     quiet: bool = False, comm: MPI.Comm = MPI.COMM_WORLD,
                     source: str = "") -> tuple[OutputDir, list]:
-    """Run the sweep of an already parsed sweep table ``raw`` (see the module docstring)."""
-    from femseg.output import OutputDir, Summary
+    """Run the sweep of an already parsed sweep table ``raw`` (see the module docstring).
+
+    The sweep's own ``summary.json`` follows the run lifecycle (:class:`SceneRun`): a case that
+    fails its checks is recorded as failed and the sweep then fails its ``cases`` check.
+    """
+    from femseg.output import OutputDir
+    from femseg.scenes.base import SceneRun
     from femseg.sweep import run_cases
 
     kind, cases, params = expand_sweep(raw)
     module = scene_module(kind)
-    target = OutputDir.create(out, overwrite=overwrite, comm=comm)
+    target = OutputDir.create(out, overwrite=overwrite, comm=comm, producer=PRODUCER)
 
     def one(item: tuple[int, Params], sub: MPI.Comm) -> dict:
         k, p = item
-        case_dir = OutputDir.create(target.path / f"case_{k:03d}", overwrite=True, comm=sub)
-        return module.run(p, case_dir, comm=sub, quiet=True)
+        case_dir = OutputDir.create(target.path / f"case_{k:03d}", overwrite=True, comm=sub,
+                                    producer=PRODUCER)
+        try:
+            return module.run(p, case_dir, comm=sub, quiet=True)
+        except RunFailed as err:  # recorded in the case's summary; the sweep goes on
+            recorded = None
+            if sub.rank == 0 and case_dir.file("summary.json").is_file():
+                recorded = json.loads(case_dir.file("summary.json").read_text())
+            return sub.bcast(recorded, root=0) or {"status": "failed", "error": str(err)}
+        finally:
+            case_dir.release()
 
-    summary = Summary(target)
-    summary.set(scene=kind, kind="sweep", source=source, n_cases=len(cases),
-                sweep={k: to_jsonable(v) for k, v in raw["sweep"].items()})
-    summaries = run_cases(list(enumerate(params)), one, comm=comm, broadcast=True)
-    summary.set(cases=[{"dir": f"case_{k:03d}", "values": to_jsonable(c),
-                        "status": s.get("status"), "summary": s}
-                       for k, (c, s) in enumerate(zip(cases, summaries, strict=True))])
-    if hasattr(module, "sweep_figure"):
-        module.sweep_figure(target, cases, summaries, comm=comm)
-    summary.complete()
+    sweep_inputs = {key: value for key, value in raw.items() if key != "scene"}
+    with SceneRun(kind, sweep_inputs, target, comm=comm, quiet=quiet, requires=()) as run:
+        run.start(kind="sweep", source=source, n_cases=len(cases),
+                  sweep={k: to_jsonable(v) for k, v in raw["sweep"].items()})
+        summaries = run_cases(list(enumerate(params)), one, comm=comm, broadcast=True)
+        run.summary.set(cases=[{"dir": f"case_{k:03d}", "values": to_jsonable(c),
+                                "status": s.get("status"), "summary": s}
+                               for k, (c, s) in enumerate(zip(cases, summaries, strict=True))])
+        if hasattr(module, "sweep_figure"):
+            module.sweep_figure(target, cases, summaries, comm=comm)
+        failed = [k for k, s in enumerate(summaries) if s.get("status") != "complete"]
+        run.check("cases", value=len(failed), limit=0,
+                  hint=f"cases {failed} failed: see their summary.json" if failed else "")
+        run.complete()
     comm.barrier()  # rank 0 writes the files: they are complete on every rank's return
     if not quiet and comm.rank == 0:
         print(f"femseg: {len(cases)} cases of {kind!r} written to {target.path}")
@@ -195,7 +236,7 @@ def _run_command(args: argparse.Namespace) -> int:
     target, summary = run_scene(args.scene, out=args.out, overwrite=args.overwrite,
                                 quiet=args.quiet, resume=args.resume)
     if MPI.COMM_WORLD.rank == 0:
-        print(f"femseg: {summary.get('status', 'done')}; outputs in {target.path}")
+        print(f"femseg: {summary.get('status', 'done')}; outputs in {target.path}", flush=True)
     return 0
 
 

@@ -50,6 +50,7 @@ __all__ = [
     "register_segregation_model",
     "segregation_kinds",
     "percolation_velocity",
+    "require_distinct",
 ]
 
 _UNITS = {"size": "mm", "density": "kg/m^3"}
@@ -81,8 +82,23 @@ def _check_ratio_range(field: str, ratio_range: Any) -> tuple[float, float] | No
     return lo, hi
 
 
+def require_distinct(field: str, values: np.ndarray, units: str) -> None:
+    """Raise naming ``field[j]`` if species ``j`` repeats an earlier species' value.
+
+    Two species with one size (or density) are one species counted twice: S between them is 0
+    and every result splits it arbitrarily, so such a mixture is refused (merge the two).
+    """
+    scale = float(np.abs(values).max(initial=0.0))
+    for j in range(1, values.size):
+        same = np.flatnonzero(np.abs(values[:j] - values[j]) <= 1e-12 * scale)
+        if same.size:
+            raise FemsegError(f"{field}[{j}]", f"got {values[j]:g} {units}, the value of "
+                              f"{field}[{same[0]}]", "distinct species values (merge "
+                              "duplicated species into one, adding their fractions)")
+
+
 def _species_values(field: str, values: Any, units: str) -> np.ndarray:
-    """Validate a non-empty 1-D array of finite, strictly positive property values."""
+    """Validate a non-empty 1-D array of finite, strictly positive, distinct property values."""
     try:
         a = np.asarray(values, dtype=float)
     except (TypeError, ValueError):
@@ -94,6 +110,7 @@ def _species_values(field: str, values: Any, units: str) -> np.ndarray:
     for k, v in enumerate(a):
         if not np.isfinite(v) or v <= 0.0:
             raise FemsegError(f"{field}[{k}]", f"got {v:g}", f"a finite value > 0 {units}")
+    require_distinct(field, a, units)
     return a
 
 

@@ -17,7 +17,7 @@ from typing import Any
 
 from mpi4py import MPI
 
-from femseg.errors import FemsegError
+from femseg.errors import FemsegError, RunFailed
 
 __all__ = ["case_groups", "run_cases"]
 
@@ -65,7 +65,9 @@ def run_cases[Case, Result](
 
     Raises:
         FemsegError: on every rank, naming the first failing case as ``cases[k]`` with its
-            error, if ``fn`` raised for any case (the other cases still ran).
+            error, if ``fn`` raised for any case (the other cases still ran) and every failure
+            was bad input (a FemsegError).
+        RunFailed: the same, when some case failed otherwise (a solver, a check, a bug).
     """
     cases = list(cases)
     if not cases:
@@ -75,7 +77,7 @@ def run_cases[Case, Result](
     sub = comm.Split(colour, key=comm.rank)
     is_group_root = sub.rank == 0
     results: dict[int, Any] = {}
-    failures: dict[int, str] = {}
+    failures: dict[int, tuple[bool, str]] = {}
     try:
         for k, case in enumerate(cases):
             if case_group[k] != colour:
@@ -83,13 +85,15 @@ def run_cases[Case, Result](
             try:
                 results[k] = fn(case, sub)
             except Exception as err:  # reported on every rank below
-                failures[k] = str(err) or type(err).__name__
+                failures[k] = (isinstance(err, FemsegError), str(err) or type(err).__name__)
     finally:
         sub.Free()
     all_failures = {k: v for part in comm.allgather(failures) for k, v in part.items()}
     if all_failures:
         first = min(all_failures)
-        raise FemsegError(f"cases[{first}]", all_failures[first])
+        if all(bad_input for bad_input, _ in all_failures.values()):
+            raise FemsegError(f"cases[{first}]", all_failures[first][1])
+        raise RunFailed(f"cases[{first}]: {all_failures[first][1]}")
     gathered = comm.gather(results if is_group_root else {}, root=0)
     ordered = None
     if comm.rank == 0:

@@ -1,4 +1,7 @@
-"""``femseg params``: JSON output against the fig. 2.4 caption, and error handling (exit 2)."""
+"""``femseg params``: JSON output against the fig. 2.4 caption, and error handling (exit 2).
+
+Output and messages come from rank 0 alone: on other ranks nothing is printed.
+"""
 
 import json
 import subprocess
@@ -6,6 +9,7 @@ import sys
 
 import numpy as np
 import pytest
+from mpi4py import MPI
 
 from femseg.cli import main
 
@@ -13,8 +17,13 @@ FIG_2_4 = ["params", "--sizes", "2,3.2,5", "--q", "3400", "--delta", "22", "--D"
 
 
 def run(capsys, argv):
+    """Exit status and rank 0's stdout/stderr (other ranks must print nothing)."""
     status = main(argv)
     out, err = capsys.readouterr()
+    world = MPI.COMM_WORLD
+    if world.rank != 0:
+        assert (out, err) == ("", ""), "printed on a rank other than 0"
+    out, err = world.bcast((out, err), root=0)
     return status, out, err
 
 
@@ -63,7 +72,11 @@ def test_params_density_and_options(capsys):
         (FIG_2_4[:-1] + ["nan"], "D"),
         (FIG_2_4[:2] + ["2,nan,5"] + FIG_2_4[3:], "sizes[1]"),
         (FIG_2_4[:2] + [""] + FIG_2_4[3:], "sizes"),
-        (FIG_2_4[:2] + ["2,x"] + FIG_2_4[3:], "sizes"),
+        (FIG_2_4[:2] + ["2,x"] + FIG_2_4[3:], "sizes[1]"),
+        (FIG_2_4[:2] + ["2,2,5"] + FIG_2_4[3:], "sizes[1]"),
+        (FIG_2_4[:2] + ["2 mm,3 kg"] + FIG_2_4[3:], "sizes[1]"),
+        (FIG_2_4[:6] + ["22 s"] + FIG_2_4[7:], "delta"),
+        (["params", "--densities", "-2500,5000", "--d", "3"] + FIG_2_4[3:], "densities[0]"),
         (FIG_2_4[:2] + ["2"] + FIG_2_4[3:], "sizes"),
         (FIG_2_4[:2] + ["1,4"] + FIG_2_4[3:], "sizes"),
         (FIG_2_4[:3] + ["--q", "fast"] + FIG_2_4[5:], "q"),
@@ -77,6 +90,20 @@ def test_bad_input_exits_2_naming_the_field(capsys, argv, field):
     assert status == 2 and out == ""
     assert err.startswith(f"femseg: error: {field}:")
     assert "allowed" in err and "Traceback" not in err
+
+
+def test_params_accept_the_unit_strings_of_scene_files(capsys):
+    _, plain, _ = run(capsys, FIG_2_4)
+    status, out, err = run(capsys, ["params", "--sizes", "2 mm, 3.2 mm, 0.5 cm", "--q",
+                                    "3400 mm^2/s", "--delta", "2.2 cm", "--D", "5.1e-6 m2/s"])
+    assert status == 0, err
+    a, b = json.loads(plain), json.loads(out)
+    np.testing.assert_allclose(b["S"], a["S"], rtol=1e-13)
+    assert b["Pe"] == pytest.approx(a["Pe"], rel=1e-12)
+    assert b["inputs"]["delta"] == {"value": pytest.approx(22.0), "units": "mm"}
+    status, out, _ = run(capsys, ["params", "--densities", "2.5 g/cm^3,5000", "--d", "0.3 cm"]
+                         + FIG_2_4[3:])
+    assert status == 0 and json.loads(out)["inputs"]["densities"]["value"] == [2500.0, 5000.0]
 
 
 @pytest.mark.parametrize(

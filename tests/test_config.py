@@ -12,11 +12,16 @@ from femseg.config import (
     TABLE,
     Field,
     Section,
+    defaulted_keys,
+    key_path,
     load_scene,
     parse_quantity,
+    parse_value,
     register_schema,
     registered_kinds,
+    scene_kinds,
     to_jsonable,
+    units_of,
     validate,
 )
 from femseg.errors import FemsegError
@@ -64,7 +69,7 @@ def test_defaults_and_conversions():
     p = check(
         {
             "mixture": {"sizes": [1, "2 mm", "0.3 cm", "0.004 m"], "D": "5.1e-6 m^2/s"},
-            "kinematics": {"q": "3400 mm2/s", "theta": "26.5 deg", "omega": "30 rpm"},
+            "kinematics": {"q": "3400 mm2/s", "theta": 26.5, "omega": "30 rpm"},
         }
     )
     assert p.mixture.sizes == pytest.approx((1.0, 2.0, 3.0, 4.0), rel=1e-14)
@@ -77,16 +82,58 @@ def test_defaults_and_conversions():
     assert p.mixture.names == ("s", "l")
     assert p.probe == () and p.restart is None
     assert p.outputs.every == 1
-    assert p.numerics.path == "numerics"
+    assert key_path(p.numerics) == "numerics" and key_path(p) == ""
+    assert key_path(p.numerics.petsc) == "numerics.petsc"
+
+
+def test_a_key_named_path_is_not_shadowed():
+    schema = Section("s", Section("numerics", Field("path", str, default="march",
+                                                    choices=("march", "2d"))))
+    p = validate({"numerics": {"path": "2d"}}, schema)
+    assert p.numerics.path == "2d" and p.numerics["path"] == "2d"
+    assert key_path(p.numerics) == "numerics"
+    assert validate({}, schema).numerics.path == "march"
+    with pytest.raises(TypeError, match="letters"):
+        Field("_path", str)  # no key can hide an attribute of Params
 
 
 def test_params_are_read_only_and_picklable():
     p = check({"mixture": {"sizes": [1.0]}})
-    assert pickle.loads(pickle.dumps(p)) == p and copy.deepcopy(p).numerics.path == "numerics"
+    for copied in (pickle.loads(pickle.dumps(p)), copy.deepcopy(p)):
+        assert copied == p and key_path(copied.numerics) == "numerics"
+        assert defaulted_keys(copied) == defaulted_keys(p)
     with pytest.raises(AttributeError):
         p.numerics.n_cells = 3
-    with pytest.raises(AttributeError, match="no key"):
+    with pytest.raises(AttributeError, match="numerics has no key 'n_cell'"):
         _ = p.numerics.n_cell
+
+
+def test_defaulted_keys_name_what_the_file_left_out():
+    p = check({"mixture": {"sizes": [1.0], "D": 4.0}, "numerics": {"n_cells": 50}})
+    keys = defaulted_keys(p)
+    assert "mixture.names" in keys and "numerics.weights" not in keys  # no default: None
+    assert "mixture.D" not in keys and "numerics.n_cells" not in keys
+    assert "outputs.every" in keys and "kinematics.q" in keys
+
+
+def test_bare_lengths_are_mm_whatever_unit_the_scene_uses():
+    """SPEC section 8: a bare length is mm; a field may receive it in m (heap W = 690 -> 0.69)."""
+    schema = Section("heap", Section("heap",
+                                     Field("W", float, default=0.69, units="m", lo=0.0,
+                                           lo_open=True),
+                                     Field("angle", float, default=0.4, units="rad"),
+                                     Field("q", float, default=3.4e-3, units="m^2/s")))
+    p = validate({"heap": {"W": 690, "angle": 25, "q": 3400}}, schema).heap
+    assert p.W == 0.69 and p.angle == pytest.approx(math.radians(25)) and p.q == 3.4e-3
+    assert validate({"heap": {"W": "0.69 m"}}, schema).heap.W == 0.69
+    assert validate({}, schema).heap.W == 0.69  # defaults are in the field's unit
+    with pytest.raises(FemsegError) as info:
+        validate({"heap": {"W": -1}}, schema)
+    assert str(info.value) == "heap.W: got -1 (allowed: (0, inf) mm)"
+    assert schema.entries[0].entries[0].describe() == "float in mm; (0, inf)"
+    assert units_of(schema) == {"heap.W": "m", "heap.angle": "rad", "heap.q": "m^2/s"}
+    assert parse_value("delta", "2.2 cm", "m") == pytest.approx(22.0)  # file unit: mm
+    assert parse_value("delta", "22", "mm") == 22.0
 
 
 @pytest.mark.parametrize(
@@ -245,3 +292,29 @@ def test_conflicting_registration():
     register_schema("test_config_other", SCHEMA)
     with pytest.raises(ValueError, match="already registered"):
         register_schema("test_config_other", Section("other"))
+
+
+def test_scene_kinds_are_listed_in_errors(mpi_tmp_path, comm):
+    assert {"chute", "heap", "tumbler"} <= set(scene_kinds())
+    for text in ("[mixture]\nsizes = [1.0]\n", 'scene = "volcano"\n', "scene = 3\n"):
+        with pytest.raises(FemsegError) as info:
+            load_scene(write_scene(mpi_tmp_path, text, comm))
+        assert info.value.field == "scene" and "chute, heap" in str(info.value)
+
+
+@pytest.mark.skip_in_parallel(reason="spawns a subprocess")
+def test_load_scene_outside_the_cli_without_dolfinx():
+    """A fresh interpreter: the kinds are known without DOLFINx; load_scene imports the scene."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    demo = Path(__file__).parents[1] / "demos" / "chute_fig24.toml"
+    code = ("import sys; from femseg.config import load_scene, scene_kinds\n"
+            "kinds = scene_kinds(); assert 'dolfinx' not in sys.modules\n"
+            "kind, p = load_scene(sys.argv[1]); print(kind, p.flow.delta, ' '.join(kinds))")
+    proc = subprocess.run([sys.executable, "-c", code, str(demo)], capture_output=True,
+                          text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    kind, delta, *kinds = proc.stdout.split()
+    assert kind == "chute" and float(delta) == 22.0 and "tumbler" in kinds

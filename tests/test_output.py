@@ -5,6 +5,10 @@ import dolfinx_solver  # noqa: F401  (must precede dolfinx / petsc4py)
 import io
 import json
 import math
+import os
+import stat
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -12,7 +16,9 @@ from mpi4py import MPI
 
 from dolfinx import fem, mesh
 from femseg.errors import FemsegError
-from femseg.output import FieldWriter, OutputDir, Summary, new_figure, plot_field, rgb_composite
+from femseg.output import (
+    FILE_MODE, FieldWriter, OutputDir, Summary, new_figure, plot_field, rgb_composite, run_state,
+)
 from femseg.progress import Progress
 
 
@@ -29,9 +35,72 @@ def test_create_refuses_existing_directory(mpi_tmp_path, comm):
         make_run(mpi_tmp_path, comm)
     assert info.value.field == "out"
     # not a femseg directory: even --overwrite refuses to delete it
+    mine = mpi_tmp_path / "mine"
+    if comm.rank == 0:
+        mine.mkdir()
+        (mine / "thesis.tex").write_text("x")
+    comm.barrier()
     with pytest.raises(FemsegError, match="not a femseg output directory"):
-        make_run(mpi_tmp_path, comm, overwrite=True)
-    assert (out.path / "notes.txt").is_file()
+        OutputDir.create(mine, overwrite=True, comm=comm)
+    assert (mine / "thesis.tex").is_file()
+
+
+def test_overwrite_refuses_another_producers_output(mpi_tmp_path, comm):
+    out = make_run(mpi_tmp_path, comm, producer="femseg run")
+    Summary(out).complete()
+    out.release()
+    with pytest.raises(FemsegError, match="holds the output of 'femseg run'"):
+        make_run(mpi_tmp_path, comm, overwrite=True, producer="chute_fig24.py")
+    assert (out.path / "summary.json").is_file()
+    make_run(mpi_tmp_path, comm, overwrite=True, producer="femseg run")
+
+
+def test_lock_refuses_a_second_process(mpi_tmp_path, comm):
+    """Another process holding the directory: create, --overwrite and open are all refused."""
+    target = mpi_tmp_path / "held"
+    holder = None
+    if comm.rank == 0:
+        script = ("import sys, time; from mpi4py import MPI; from femseg.output import OutputDir;"
+                  "OutputDir.create(sys.argv[1], comm=MPI.COMM_SELF); print('held', flush=True);"
+                  "time.sleep(60)")
+        env = {k: v for k, v in os.environ.items() if not k.startswith(("PMI", "MPI", "HYDRA"))}
+        holder = subprocess.Popen([sys.executable, "-c", script, str(target)], env=env,
+                                  stdout=subprocess.PIPE, text=True)
+        assert holder.stdout.readline().strip() == "held"
+    comm.barrier()
+    try:
+        for attempt in (dict(), dict(overwrite=True)):
+            with pytest.raises(FemsegError, match=r"being written by .*\(pid \d+"):
+                OutputDir.create(target, comm=comm, **attempt)
+        with pytest.raises(FemsegError, match="being written by"):
+            OutputDir.open(target, comm=comm)
+        assert run_state(target)["live"]
+    finally:
+        if holder is not None:
+            holder.kill()
+            holder.wait()
+    comm.barrier()
+    OutputDir.create(target, overwrite=True, comm=comm)  # the lock died with its process
+
+
+def test_files_are_readable_by_others(mpi_tmp_path, comm):
+    out = make_run(mpi_tmp_path, comm)
+    out.write_text("a.txt", "x")
+    out.write_npz("b.npz", x=np.arange(3))
+    Summary(out)
+    comm.barrier()
+    for name in ("a.txt", "b.npz", "summary.json"):
+        mode = stat.S_IMODE((out.path / name).stat().st_mode)
+        assert mode == FILE_MODE and mode & 0o004, (name, oct(mode))
+
+
+def test_discard_if_unused(mpi_tmp_path, comm):
+    out = make_run(mpi_tmp_path, comm)
+    assert out.discard_if_unused() and not out.path.exists()
+    out = make_run(mpi_tmp_path, comm)
+    out.write_text("x.csv", "a\n")
+    assert not out.discard_if_unused() and out.path.is_dir()
+    assert not OutputDir(out.path, comm).discard_if_unused()  # not created by this run
 
 
 def test_overwrite_replaces_earlier_run(mpi_tmp_path, comm):
@@ -79,7 +148,7 @@ def test_json_converts_numpy_and_refuses_nan(mpi_tmp_path, comm):
         out.write_json("b.json", {"x": object()})
     comm.barrier()
     assert json.loads(path.read_text()) == data  # the earlier file survives a failed write
-    assert sorted(p.name for p in out.path.iterdir()) == ["a.json"]  # no temporary files left
+    assert sorted(p.name for p in out.path.iterdir()) == [".femseg.lock", "a.json"]  # no temp files
 
 
 def test_csv_round_trip_and_errors(mpi_tmp_path, comm):
@@ -146,14 +215,19 @@ def p1_functions(comm, names):
 def test_field_writer_two_steps(mpi_tmp_path, comm):
     msh, (c_s, c_l) = p1_functions(comm, ["c_s", "c_l"])
     path = mpi_tmp_path / "c.bp"
-    with FieldWriter(comm, path, [c_s, c_l]) as writer:
-        for t in (0.0, 0.5):
-            c_s.interpolate(lambda x, t=t: 0.5 + t * x[0])
-            c_l.x.array[:] = 1.0 - c_s.x.array
-            writer.write(t)
-    comm.barrier()
-    assert path.is_dir() and (path / "md.idx").is_file()
-    assert sum(f.stat().st_size for f in path.glob("data.*")) > 0
+    for rewrite in (False, True):
+        with FieldWriter(comm, path, [c_s, c_l]) as writer:
+            for t in (0.0, 0.5):
+                c_s.interpolate(lambda x, t=t: 0.5 + t * x[0])
+                c_l.x.array[:] = 1.0 - c_s.x.array
+                writer.write(t)
+                # until closed, only a hidden partial series exists: nothing looks complete
+                assert not path.exists() or rewrite
+                assert len(list(mpi_tmp_path.glob(".c.*.partial.bp"))) == 1
+        comm.barrier()
+        assert path.is_dir() and (path / "md.idx").is_file()
+        assert sum(f.stat().st_size for f in path.glob("data.*")) > 0
+        assert sorted(p.name for p in mpi_tmp_path.iterdir()) == ["c.bp"]
 
 
 def test_field_writer_refuses_nan_on_any_rank(mpi_tmp_path, comm):
@@ -218,7 +292,7 @@ def test_plot_field_rgb_and_shape_check():
 
 def test_progress_draws_on_rank0_only(comm):
     stream = io.StringIO()
-    with Progress(4, comm=comm, enabled=True, label="run", stream=stream, min_interval=0) as bar:
+    with Progress(4, comm=comm, style="bar", label="run", stream=stream, min_interval=0) as bar:
         for _ in range(4):
             bar.update(its=3)
     text = stream.getvalue()
@@ -229,10 +303,35 @@ def test_progress_draws_on_rank0_only(comm):
         assert text == ""
 
 
-def test_progress_quiet_when_not_a_tty(comm):
+def test_progress_prints_plain_lines_when_not_a_tty(comm):
+    """Under mpirun stderr is a pipe: rank 0 prints lines (first update, every interval, end)."""
     stream = io.StringIO()  # isatty() is False
-    with Progress(3, comm=comm, stream=stream) as bar:
-        bar.update(3)
+    with Progress(10, comm=comm, stream=stream, label="heap march", line_interval=0.0) as bar:
+        for k in range(10):
+            bar.update(x=f"{0.1 * (k + 1):.1f}")
+    lines = stream.getvalue().splitlines()
+    if comm.rank == 0:
+        assert "\r" not in stream.getvalue() and len(lines) == 11
+        assert lines[0].startswith("heap march: 1/10 (10%) x=0.1 elapsed 0:00 ETA 0:0")
+        assert lines[9].startswith("heap march: 10/10 (100%) x=1.0 elapsed")
+        assert lines[10].startswith("heap march: done, 10/10 in 0:00")
+    else:
+        assert lines == []
+    stream = io.StringIO()
+    with Progress(10, comm=comm, stream=stream, line_interval=3600) as bar:
+        for _ in range(10):
+            bar.update()
+    assert len(stream.getvalue().splitlines()) == (2 if comm.rank == 0 else 0)  # first, done
+
+
+def test_progress_quiet_and_heartbeat(comm):
+    stream = io.StringIO()
+    beats = []
+    with Progress(3, comm=comm, enabled=False, stream=stream, heartbeat=beats.append,
+                  heartbeat_interval=0.0) as bar:
+        bar.update(t="0.1")
+        bar.update(2)
     assert stream.getvalue() == "" and bar.count == 3
+    assert beats == [{"step": 1, "total": 3, "t": "0.1"}, {"step": 3, "total": 3}]
     with pytest.raises(FemsegError):
         Progress(-1, comm=MPI.COMM_SELF)

@@ -1,4 +1,5 @@
-"""``femseg run`` / ``femseg sweep`` end to end on a tiny chute scene (1 and 2 ranks)."""
+"""``femseg run`` / ``femseg sweep`` end to end on a tiny chute scene and the lifecycle's toy
+scene (1 and 2 ranks): outputs, exit statuses 0 / 2 / 3 / 130, messages printed once."""
 
 import dolfinx_solver  # noqa: F401  (must precede dolfinx)
 
@@ -8,6 +9,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import lifecycle_toy  # noqa: F401  (registers the scene kind "toy")
 import numpy as np
 import pytest
 from mpi4py import MPI
@@ -42,10 +44,27 @@ def write_scene(directory: Path, name: str, text: str) -> Path:
     return path
 
 
+def cli(capsys, argv):
+    """Exit status and rank 0's stdout/stderr; every other rank must have printed nothing."""
+    capsys.readouterr()
+    status = main(argv)
+    out, err = capsys.readouterr()
+    world = MPI.COMM_WORLD
+    if world.rank != 0:
+        assert (out, err) == ("", ""), "printed on a rank other than 0"
+    return status, *world.bcast((out, err), root=0)
+
+
+def snapshot(directory: Path) -> dict[str, tuple[int, int]]:
+    """(mtime, size) of every file of a run directory, but its lock."""
+    return {str(f.relative_to(directory)): (f.stat().st_mtime_ns, f.stat().st_size)
+            for f in sorted(directory.rglob("*")) if f.is_file() and f.name != ".femseg.lock"}
+
+
 def test_run_writes_all_outputs_and_refuses_to_overwrite(mpi_tmp_path, capsys):
     scene = write_scene(mpi_tmp_path, "tiny.toml", TINY.format(extra=""))
     out = mpi_tmp_path / "run"
-    assert main(["run", str(scene), "--out", str(out), "--quiet"]) == 0
+    assert cli(capsys, ["run", str(scene), "--out", str(out), "--quiet"])[0] == 0
     for name in ("summary.json", "profiles.csv", "composite.png", "profiles.png", "field.npz"):
         assert (out / name).is_file(), name
     assert (out / "fields.bp").is_dir()
@@ -61,11 +80,17 @@ def test_run_writes_all_outputs_and_refuses_to_overwrite(mpi_tmp_path, capsys):
     assert table.shape == (2 * 25, 5)
     assert np.allclose(table[:, 2:].sum(axis=1), 1.0, atol=1e-8)
 
-    capsys.readouterr()
-    assert main(["run", str(scene), "--out", str(out), "--quiet"]) == 2
-    assert "femseg: error: out" in capsys.readouterr().err
-    assert main(["run", str(scene), "--out", str(out), "--quiet", "--overwrite"]) == 0
-    assert main(["run", str(scene), "--out", str(out), "--quiet", "--resume"]) == 0
+    status, _, err = cli(capsys, ["run", str(scene), "--out", str(out), "--quiet"])
+    assert status == 2 and err.count("femseg: error: out") == 1
+    assert cli(capsys, ["run", str(scene), "--out", str(out), "--quiet", "--overwrite"])[0] == 0
+    MPI.COMM_WORLD.barrier()
+    before, summary = snapshot(out), (out / "summary.json").read_text()
+    MPI.COMM_WORLD.barrier()
+    status, stdout, _ = cli(capsys, ["run", str(scene), "--out", str(out), "--resume"])
+    MPI.COMM_WORLD.barrier()
+    # resuming a complete run recomputes nothing: every file untouched, same summary
+    assert status == 0 and "complete" in stdout
+    assert snapshot(out) == before and (out / "summary.json").read_text() == summary
 
 
 @pytest.mark.parametrize("extra, field", [
@@ -76,33 +101,56 @@ def test_run_writes_all_outputs_and_refuses_to_overwrite(mpi_tmp_path, capsys):
 ])
 def test_bad_scene_exits_2_naming_the_key(mpi_tmp_path, capsys, extra, field):
     scene = write_scene(mpi_tmp_path, "bad.toml", TINY.format(extra=extra))
-    code = main(["run", str(scene), "--out", str(mpi_tmp_path / "bad"), "--quiet"])
-    err = capsys.readouterr().err
+    code, _, err = cli(capsys, ["run", str(scene), "--out", str(mpi_tmp_path / "bad"),
+                                "--quiet"])
     assert code == 2
-    assert err.startswith("femseg: error: ") and field in err
+    assert err.startswith("femseg: error: ") and field in err and err.count("\n") == 1
+    assert not (mpi_tmp_path / "bad").exists()  # a rejected input leaves no directory
 
 
 def test_wrong_unit_and_out_of_range_name_the_key(mpi_tmp_path, capsys):
     text = TINY.format(extra="").replace('delta = "2.2 cm"', 'delta = "22 s"')
     scene = write_scene(mpi_tmp_path, "unit.toml", text)
-    assert main(["run", str(scene), "--out", str(mpi_tmp_path / "u"), "--quiet"]) == 2
-    assert "flow.delta" in capsys.readouterr().err
+    code, _, err = cli(capsys, ["run", str(scene), "--out", str(mpi_tmp_path / "u"), "--quiet"])
+    assert code == 2 and "flow.delta" in err
     text = TINY.format(extra="").replace("n_cells = 24", "n_cells = 8")
     scene = write_scene(mpi_tmp_path, "coarse.toml", text)
-    assert main(["run", str(scene), "--out", str(mpi_tmp_path / "c"), "--quiet"]) == 2
-    err = capsys.readouterr().err
-    assert "numerics.n_cells" in err and ">= 18 cells" in err
+    code, _, err = cli(capsys, ["run", str(scene), "--out", str(mpi_tmp_path / "c"), "--quiet"])
+    assert code == 2 and "numerics.n_cells" in err and ">= 18 cells" in err
     scene = write_scene(mpi_tmp_path, "kind.toml", 'scene = "volcano"\n')
-    assert main(["run", str(scene), "--out", str(mpi_tmp_path / "k"), "--quiet"]) == 2
-    assert "scene" in capsys.readouterr().err
+    code, _, err = cli(capsys, ["run", str(scene), "--out", str(mpi_tmp_path / "k"), "--quiet"])
+    assert code == 2 and "unknown scene kind 'volcano'" in err and "chute, heap" in err
 
 
-def test_sweep_runs_every_case(mpi_tmp_path):
+@pytest.mark.parametrize(("fault", "status", "words"), [
+    ("[model]\nc_max = 1.73\nc_min = -0.12\n", 3, "bounds: c in [-0.12, 1.73]"),
+    ("[model]\ndrift = 0.75\n", 3, "sum_c"),
+    ('[fault]\nat = "step"\n', 3, "Permission denied"),
+    ('[fault]\nat = "step"\nkind = "interrupt"\n', 130, "--resume"),
+    ('[fault]\nat = "setup"\nkind = "femseg"\n', 2, "model.steps: the toy rejects"),
+    ("", 0, ""),
+])
+def test_exit_status_of_each_ending(mpi_tmp_path, capsys, fault, status, words):
+    scene = write_scene(mpi_tmp_path, "toy.toml", 'scene = "toy"\n' + fault)
+    out = mpi_tmp_path / "toy"
+    code, stdout, err = cli(capsys, ["run", str(scene), "--out", str(out), "--quiet"])
+    assert code == status, err
+    assert words in err and err.count("femseg: ") == (status != 0)
+    if status == 130:
+        assert f"femseg run {scene} --out {out} --resume" in err
+    if status == 2:
+        assert not out.exists()
+    else:
+        expected = {0: "complete", 3: "failed", 130: "interrupted"}[status]
+        assert json.loads((out / "summary.json").read_text())["status"] == expected
+
+
+def test_sweep_runs_every_case(mpi_tmp_path, capsys):
     text = TINY.format(extra="") + '[sweep]\n"flow.Pe" = [10.0, 20.0]\n"profile.kind" = ' \
         '["linear", "bagnold"]\n'
     scene = write_scene(mpi_tmp_path, "sweep.toml", text)
     out = mpi_tmp_path / "sweep"
-    assert main(["sweep", str(scene), "--out", str(out), "--quiet"]) == 0
+    assert cli(capsys, ["sweep", str(scene), "--out", str(out), "--quiet"])[0] == 0
     summary = json.loads((out / "summary.json").read_text())
     assert summary["n_cases"] == 4 and summary["status"] == "complete"
     pes = [c["summary"]["groups"]["Pe"] for c in summary["cases"]]
@@ -114,8 +162,23 @@ def test_sweep_runs_every_case(mpi_tmp_path):
 def test_sweep_names_the_bad_swept_value(mpi_tmp_path, capsys):
     text = TINY.format(extra="") + '[sweep]\n"numerics.n_cells" = [24, 1]\n'
     scene = write_scene(mpi_tmp_path, "bad_sweep.toml", text)
-    assert main(["sweep", str(scene), "--out", str(mpi_tmp_path / "bs"), "--quiet"]) == 2
-    assert "sweep.numerics.n_cells" in capsys.readouterr().err
+    code, _, err = cli(capsys, ["sweep", str(scene), "--out", str(mpi_tmp_path / "bs"),
+                                "--quiet"])
+    assert code == 2 and "sweep.numerics.n_cells" in err
+    assert not (mpi_tmp_path / "bs").exists()
+
+
+def test_sweep_with_a_failing_case_fails(mpi_tmp_path, capsys):
+    """A case that fails its checks is recorded; the sweep completes the others and exits 3."""
+    scene = write_scene(mpi_tmp_path, "toy_sweep.toml",
+                        'scene = "toy"\n[sweep]\n"model.c_max" = [1.0, 1.5, 1.0]\n')
+    out = mpi_tmp_path / "ts"
+    code, _, err = cli(capsys, ["sweep", str(scene), "--out", str(out), "--quiet"])
+    assert code == 3 and "cases" in err and "[1]" in err
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["status"] == "failed" and summary["failed_checks"] == ["cases"]
+    assert [c["status"] for c in summary["cases"]] == ["complete", "failed", "complete"]
+    assert summary["cases"][1]["summary"]["failed_checks"] == ["bounds"]
 
 
 @pytest.mark.skip_in_parallel(reason="spawns mpirun -n 2 itself")

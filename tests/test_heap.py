@@ -203,7 +203,7 @@ def test_gauss_species_rule_matches_midpoint_curve():
         ("mixture", "a_min", 2.0, "mixture.a_max"),
         ("mixture", "d_alpha", 1.0, "mixture.d_alpha"),
         ("numerics", "path", "3d", "numerics.path"),
-        ("heap", "W_F", 0.7, "heap.W_F"),
+        ("heap", "W_F", 700, "heap.W_F"),  # bare lengths are mm (W = 690 mm)
         ("mixture", "sigma", -0.3, "mixture.sigma"),
     ],
 )

@@ -182,7 +182,7 @@ class SizeSegregation(_PairwiseModel):
 
     def pair(self, a_i: np.ndarray, a_j: np.ndarray) -> np.ndarray:
         """S(a_i, a_j) in mm for diameters in mm, eq. (3.3)."""
-        return self.B * np.minimum(a_i, a_j) * np.log(a_i / a_j)
+        return self.B * np.minimum(a_i, a_j) * (np.log(a_i) - np.log(a_j))  # exactly antisymmetric
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -209,7 +209,7 @@ class DensitySegregation(_PairwiseModel):
 
     def pair(self, a_i: np.ndarray, a_j: np.ndarray) -> np.ndarray:
         """S(rho_i, rho_j) in mm for densities in kg/m^3, eq. (3.12) (light rises)."""
-        return self.C_D * self.d * np.log(a_j / a_i)
+        return self.C_D * self.d * (np.log(a_j) - np.log(a_i))
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)

@@ -170,3 +170,9 @@ def test_make_distribution():
     assert tri.mode == pytest.approx(1.25)
     sieve = make_distribution("tabulated", ranges=TABLE_5_1, d0=2.0)
     assert sieve.a_max == pytest.approx(2.0)
+
+
+def test_duplicated_species_values_are_refused():
+    with pytest.raises(FemsegError) as info:
+        Mixture.discrete([1.0, 2.0, 1.0])
+    assert info.value.field == "values[2]" and "values[0]" in str(info.value)

@@ -113,3 +113,64 @@ def test_registry_and_plugin():
         from femseg import segregation
 
         segregation._REGISTRY.pop("linear-test")
+
+
+@pytest.mark.parametrize("values", [[1.0, 1.0], [2.0, 3.0, 2.0], [1.0, 1.0 + 1e-14]])
+def test_duplicated_species_are_refused(values):
+    with pytest.raises(FemsegError) as info:
+        SizeSegregation().matrix(values, field="mixture.sizes")
+    j = len(values) - 1 if len(values) == 3 else 1
+    assert info.value.field == f"mixture.sizes[{j}]" and "merge" in str(info.value)
+    SizeSegregation().matrix([1.0, 1.0 + 1e-6])  # distinct, if close
+
+
+# -- the shared [segregation] section of scene files ------------------------------------------
+
+def _section(**raw):
+    from femseg.config import Section, validate
+    from femseg.scenes.mixture_input import segregation_section
+
+    schema = Section("scene", segregation_section(allow_extrapolation=False))
+    return validate({"segregation": raw}, schema).segregation
+
+
+def test_section_defaults_follow_the_mixture_property():
+    from femseg.scenes.mixture_input import segregation_matrix
+
+    S = segregation_matrix(_section(), [2.0, 3.2, 5.0], property="size")
+    np.testing.assert_allclose(S, SizeSegregation().matrix([2.0, 3.2, 5.0]), rtol=1e-15)
+    S = segregation_matrix(_section(C_D=0.1), [2500.0, 5000.0], property="density", d=3.0)
+    assert S[0, 1] == pytest.approx(0.1 * 3.0 * np.log(2.0))
+    assert not segregation_matrix(_section(enabled=False), [1.0, 2.0], property="size").any()
+
+
+def test_section_reaches_the_model_registry():
+    from femseg.scenes.mixture_input import segregation_matrix
+
+    register_segregation_model("test_section_law", lambda *, scale=1.0: CallableSegregation(
+        function=lambda a, b: scale * (a - b)))
+    s = _section(model="test_section_law", params={"scale": 2.0})
+    S = segregation_matrix(s, [1.0, 2.0, 4.0], property="size")
+    assert S[2, 0] == pytest.approx(6.0)
+    with pytest.raises(FemsegError) as info:
+        segregation_matrix(_section(model="test_section_law", params={"bogus": 1}),
+                           [1.0, 2.0], property="size")
+    assert info.value.field.startswith("segregation.params")
+
+
+@pytest.mark.parametrize(("raw", "kwargs", "field", "words"), [
+    ({"model": "volcanic"}, {"property": "size"}, "segregation.model", "one of size, density"),
+    ({"model": "density"}, {"property": "size", "d": 3.0}, "segregation.model", "size model"),
+    ({}, {"property": "density"}, "mixture.d", "diameter"),
+    ({}, {"property": "size", "values": [1.0, 4.0]}, "mixture",
+     "set segregation.allow_extrapolation = true"),
+])
+def test_section_errors_name_the_scene_key(raw, kwargs, field, words):
+    from femseg.scenes.mixture_input import segregation_matrix
+
+    values = kwargs.pop("values", [1.0, 2.0])
+    with pytest.raises(FemsegError) as info:
+        segregation_matrix(_section(**raw), values, **kwargs)
+    assert info.value.field == field and words in str(info.value)
+    assert segregation_matrix(_section(allow_extrapolation=True), [1.0, 4.0],
+                              property="size")[1, 0] > 0

@@ -1,9 +1,20 @@
-"""The ``[mixture]`` section shared by the polydisperse scenes (heap, tumbler) and its builder.
+"""The input sections every scene shares: ``[mixture]`` and ``[segregation]``, and builders.
 
-A feed is either a continuous distribution on a~ in [a_min, a_max] (table 3.1: uniform,
-triangular, truncated log-normal) discretised into species by a quadrature rule (the seed's
-midpoint rule with class width d_alpha, or Gauss–Legendre), or a list of discrete species.
-a~ = diameter/d0 for size mixtures (eq. 3.3) and rho/rho0 for density mixtures (eq. 3.12).
+``[mixture]`` (:func:`mixture_section`, :func:`build_mixture`): a feed is either a continuous
+distribution on a~ in [a_min, a_max] (table 3.1: uniform, triangular, truncated log-normal)
+discretised into species by a quadrature rule (the seed's midpoint rule with class width
+d_alpha, or Gauss–Legendre), or a list of discrete species. a~ = diameter/d0 for size mixtures
+(eq. 3.3) and rho/rho0 for density mixtures (eq. 3.12).
+
+``[segregation]`` (:func:`segregation_section`, :func:`segregation_matrix`): the model of the
+segregation length S (``model`` = ``"size"``, eq. 3.3, ``"density"``, eq. 3.12, or any kind
+registered with :func:`femseg.segregation.register_segregation_model`, whose keyword
+parameters come from ``[segregation.params]``; default: the mixture's property), its constants
+B and C_D, ``allow_extrapolation`` beyond the fitted ratio range and ``enabled = false`` for
+pure advection–diffusion. A scene includes both sections in its schema::
+
+    SCHEMA = Section("chute", mixture_section(...), segregation_section(), ...)
+    S = segregation_matrix(p.segregation, mixture.values, property=mixture.property, d=p.mixture.d)
 """
 
 from __future__ import annotations
@@ -12,9 +23,13 @@ from typing import Any
 
 import numpy as np
 
-from femseg.config import Field, Params, Section
+from femseg.config import TABLE, Field, Params, Section
 from femseg.errors import FemsegError
 from femseg.mixture import Distribution, Mixture, discretise, make_distribution
+from femseg.segregation import (
+    DensitySegregation, SegregationModel, SizeSegregation, make_segregation_model,
+    segregation_kinds,
+)
 
 DISTRIBUTIONS = ("uniform", "triangular", "lognormal")
 
@@ -106,3 +121,78 @@ def build_mixture(m: Params) -> Mixture:
                                 property=m.property, d0=reference(m))
     except FemsegError as err:
         raise scoped("mixture", err) from None
+
+
+def segregation_section(*, B: float = 0.26, C_D: float = 0.081,
+                        allow_extrapolation: bool = False,
+                        doc: str = "segregation length S, eqs. 3.3 / 3.12") -> Section:
+    """The ``[segregation]`` schema, with a scene's defaults for the constants."""
+    return Section(
+        "segregation",
+        Field("model", str, required=False,
+              doc="size (eq. 3.3), density (eq. 3.12) or a registered model (default: the "
+                  "mixture's property)"),
+        Field("enabled", bool, default=True, doc="false: no segregation (S = 0)"),
+        Field("B", float, default=B, lo=0.0, lo_open=True, doc="size constant, eq. 3.3"),
+        Field("C_D", float, default=C_D, lo=0.0, lo_open=True, doc="density constant, eq. 3.12"),
+        Field("allow_extrapolation", bool, default=allow_extrapolation,
+              doc="accept pair ratios beyond the fitted range (size 1/3..3, density 0.1..10)"),
+        Field("params", TABLE, required=False, doc="keyword parameters of a registered model"),
+        doc=doc,
+    )
+
+
+def segregation_model(s: Params, *, property: str, d: float | None = None) -> SegregationModel:
+    """The model a validated ``[segregation]`` section selects.
+
+    Args:
+        s: the section.
+        property: the mixture's property (``"size"`` or ``"density"``).
+        d: the common diameter (mm) of a density mixture (eq. 3.12).
+
+    Raises:
+        FemsegError: ``segregation.model`` unknown, or for another property than the mixture's;
+            a registered model's parameters rejected (``segregation.params``).
+    """
+    kind = s.model or property
+    if kind not in segregation_kinds():
+        raise FemsegError("segregation.model", f"unknown model {kind!r}",
+                          "one of " + ", ".join(segregation_kinds()))
+    if kind == "size":
+        model: SegregationModel = SizeSegregation(B=s.B)
+    elif kind == "density":
+        if d is None:
+            raise FemsegError("mixture.d", "a density model needs the particle diameter",
+                              "a diameter > 0 mm")
+        model = DensitySegregation(d=d, C_D=s.C_D)
+    else:
+        try:
+            model = make_segregation_model(kind, **dict(s.params or {}))
+        except FemsegError as err:
+            raise scoped("segregation.params", err) from None
+    if model.property != property:
+        raise FemsegError("segregation.model", f"{kind!r} is a {model.property} model but "
+                          f"mixture.property = {property!r}", f"a {property} model")
+    return model
+
+
+def segregation_matrix(s: Params, values: Any, *, property: str, d: float | None = None,
+                       field: str = "mixture") -> np.ndarray:
+    """S (mm) of the species ``values`` (mm or kg/m^3) under a ``[segregation]`` section.
+
+    ``enabled = false`` gives S = 0. A mixture beyond the fitted ratio range is refused naming
+    ``segregation.allow_extrapolation``.
+    """
+    model = segregation_model(s, property=property, d=d)
+    S = model.matrix(values, allow_extrapolation=True, field=field)  # validates the values
+    if not s.enabled:
+        return np.zeros_like(S)
+    if not s.allow_extrapolation:
+        try:
+            model.matrix(values, allow_extrapolation=False, field=field)
+        except FemsegError as err:
+            message = str(err).split(": ", 1)[-1].split(" (allowed:")[0]
+            lo, hi = getattr(model, "ratio_range", None) or (0.0, float("inf"))
+            raise FemsegError(field, message, f"pair ratios in [{lo:g}, {hi:g}]; or set "
+                              "segregation.allow_extrapolation = true") from None
+    return S

@@ -7,7 +7,7 @@ import ufl
 from mpi4py import MPI
 
 from dolfinx import fem, mesh
-from femseg.errors import FemsegError
+from femseg.errors import FemsegError, RunFailed
 from femseg.sweep import case_groups, run_cases
 
 
@@ -77,3 +77,17 @@ def test_serial_runs_every_case_on_one_rank(comm):
     assert comm.size == 1
     results = run_cases([1, 2, 3], record, comm=comm)
     assert [r["world_ranks"] for r in results] == [[0], [0], [0]]
+
+
+def crash_on_two(case, sub):
+    if case == 2:
+        raise ZeroDivisionError("solver blew up")
+    return fail_on_odd(case, sub)
+
+
+def test_a_failure_that_is_not_bad_input_is_a_run_failure(comm):
+    """Bad input in one case and a crash in another: the sweep failed (exit 3), not bad input."""
+    with pytest.raises(RunFailed, match=r"cases\[1\]: mixture.sizes: case 1 is odd"):
+        run_cases([0, 1, 2], crash_on_two, comm=comm)
+    with pytest.raises(RunFailed, match=r"cases\[0\]: solver blew up"):
+        run_cases([2], crash_on_two, comm=comm)

@@ -6,11 +6,16 @@ Crank–Nicolson steps, ``--species`` species; the mesh and forms are built once
 * ``bare``: the time stepper alone;
 * ``lifecycle``: inside a :class:`~femseg.scenes.base.SceneRun` (summary, heartbeat, endings)
   with the checks of a scene at the end (global bounds, sum-c drift, one budget);
-* ``every step``: the same with the checks after *every* step (the worst a scene could do:
-  two allreduces and three checks per step).
+* ``track locally``: the same, also tracking the extreme concentrations and the sum-c drift
+  after every step on each rank's own dofs (NumPy only, no communication), reduced once at the
+  end (how a scene should watch every step);
+* ``every step``: the full checks after *every* step (the worst a scene could do: global
+  bounds, drift and a mass budget, four reductions and n integrals per step).
 
 The variants alternate ``--repeats`` times; the minimum time of each is reported with the
-ratios to ``bare``. A quick same-run ratio, not a timing for publication::
+ratios to ``bare``. On a shared machine those ratios carry the noise of the other jobs, so the
+time spent *inside* the checks is also measured in the same run and reported as a fraction of
+that run's time (robust to the load). A quick same-run ratio, not a timing for publication::
 
     mpirun -n 2 python benchmarks/bench_checks.py [--steps 150] [--species 4] [--repeats 3]
 """
@@ -53,15 +58,39 @@ def main() -> None:
     root = Path(tempfile.mkdtemp(prefix="bench-checks-") if comm.rank == 0 else "")
     root = Path(comm.bcast(str(root), root=0))
 
+    spent = [0.0]
+
     def checks(run: SceneRun) -> None:
+        t0 = time.perf_counter()
         lo, hi = system.bounds(system.C_old)
         run.check_bounds(lo, hi)
         run.check_sum(system.sum_drift(system.C_old), tol=1e-2)
         mass = problem.integrals.mass(system.C_old)
         run.check("budget", value=float(abs(mass - mass0).max() / abs(mass0).max()),
                   limit=1e-8)
+        spent[0] += time.perf_counter() - t0
 
-    def one(variant: str, k: int) -> float:
+    watch = {"lo": 1.0, "hi": 0.0, "drift": 0.0}
+
+    def track(_stepper) -> None:
+        t0 = time.perf_counter()
+        own = system.C_old[: system.n_owned]
+        watch["lo"] = min(watch["lo"], float(own.min(initial=1.0)))
+        watch["hi"] = max(watch["hi"], float(own.max(initial=0.0)))
+        drift = float(abs(own.sum(axis=1) - 1.0).max(initial=0.0))
+        watch["drift"] = max(watch["drift"], drift)
+        spent[0] += time.perf_counter() - t0
+
+    def tracked(run: SceneRun) -> None:
+        t0 = time.perf_counter()
+        run.check_bounds(comm.allreduce(watch["lo"], op=MPI.MIN),
+                         comm.allreduce(watch["hi"], op=MPI.MAX))
+        run.check_sum(comm.allreduce(watch["drift"], op=MPI.MAX), tol=1e-2)
+        spent[0] += time.perf_counter() - t0
+
+    def one(variant: str, k: int) -> tuple[float, float]:
+        watch.update(lo=1.0, hi=0.0, drift=0.0)
+        spent[0] = 0.0
         system.set_state(problem.well_mixed())
         stepper = TimeStepper(system, StepControl(scheme="cn", dt=dt))
         comm.barrier()
@@ -72,25 +101,32 @@ def main() -> None:
             out = OutputDir.create(root / f"{variant.replace(' ', '_')}_{k}", comm=comm)
             with SceneRun("tumbler", p, out, comm=comm, quiet=True) as run:
                 run.start()
-                every = (lambda s: checks(run)) if variant == "every step" else None
-                stepper.run(args.steps * dt, on_step=every)
+                every = {"every step": lambda _s: checks(run), "track locally": track}
+                stepper.run(args.steps * dt, on_step=every.get(variant))
+                if variant == "track locally":
+                    tracked(run)
                 checks(run)
                 run.complete()
         comm.barrier()
-        return time.perf_counter() - t0
+        total = time.perf_counter() - t0
+        return total, comm.allreduce(spent[0], op=MPI.MAX) / total
 
-    variants = ("bare", "lifecycle", "every step")
+    variants = ("bare", "lifecycle", "track locally", "every step")
     one("bare", -1)  # warm-up: JIT, first factorisations
-    times = {v: [] for v in variants}
+    times: dict[str, list[float]] = {v: [] for v in variants}
+    share: dict[str, list[float]] = {v: [] for v in variants}
     for k in range(args.repeats):
         for v in variants:
-            times[v].append(one(v, k))
+            total, fraction = one(v, k)
+            times[v].append(total)
+            share[v].append(fraction)
     if comm.rank == 0:
         best = {v: min(t) for v, t in times.items()}
         print(f"tumbler h={args.h:g}, {model.n} species, {problem.dofs} dofs, {args.steps} steps, "
               f"{comm.size} ranks; min of {args.repeats} runs")
         for v in variants:
-            print(f"  {v:<11s} {best[v]:8.3f} s   ratio to bare {best[v] / best['bare']:.3f}")
+            print(f"  {v:<13s} {best[v]:8.3f} s   ratio to bare {best[v] / best['bare']:.3f}   "
+                  f"time inside the checks {100 * min(share[v]):.3f} % of the run")
         shutil.rmtree(root, ignore_errors=True)
 
 

@@ -269,3 +269,31 @@ def test_ctrl_c_under_mpirun_ends_interrupted(tmp_path):
     assert "Traceback" not in err
     s = json.loads((out / "summary.json").read_text())
     assert s["status"] == "interrupted" and "--resume" in s["hint"]
+
+
+# -- resource guard ------------------------------------------------------------------------------
+
+def test_resource_guard_refuses_with_the_estimate_and_the_machine(mpi_tmp_path, comm):
+    from femseg.resources import available_memory, estimate_resources, guard_resources
+
+    free = available_memory()
+    assert 1e8 < free < 1e14
+    small = guard_resources(n_species=3, n_dofs=201, n_steps=200, stored_steps=200,
+                            field="numerics.n_cells")
+    assert small["memory_bytes"] < 1e9 and small["available_bytes"] == free
+    with pytest.raises(FemsegError) as info:  # issue 14: n_cells = 1e9 was killed at 22 GB
+        guard_resources(n_species=3, n_dofs=10**9 + 1, n_steps=200, field="numerics.n_cells")
+    text = str(info.value)
+    assert info.value.field == "numerics.n_cells" and "reduce numerics.n_cells" in text
+    assert "available" in text and "TB" in text and "GB" in text
+    with pytest.raises(FemsegError, match="20 GB available"):
+        guard_resources(n_species=500, n_dofs=10**5, n_steps=10**4, stored_steps=10**4,
+                        field="numerics.dx", available=20e9)
+    a = estimate_resources(n_species=2, n_dofs=1000, n_steps=10)
+    b = estimate_resources(n_species=4, n_dofs=1000, n_steps=20, stored_steps=20)
+    assert b["memory_bytes"] > a["memory_bytes"] and b["time_s"] == pytest.approx(4 * a["time_s"])
+    out = fresh(mpi_tmp_path, comm)
+    with SceneRun("toy", toy(), out, comm=comm, requires=()) as run:
+        estimate = run.guard_resources(n_species=2, n_dofs=100, n_steps=5, field="model.steps")
+        run.complete()
+    assert estimate["ranks"] == comm.size and summary_of(out)["estimate"]["n_dofs"] == 100

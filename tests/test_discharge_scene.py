@@ -13,9 +13,6 @@ from femseg.errors import FemsegError
 from femseg.output import OutputDir, atomic_write_bytes
 from femseg.scenes import hopper
 
-# the scene runs inside the shared run lifecycle (SPEC §7), femseg.scenes.base
-pytest.importorskip("femseg.scenes.base", reason="SceneRun (femseg/scenes/base.py) not on main")
-
 # a small hopper (W = 120 mm, H = 150 mm, delta = 18 mm) emptied at 4000 mm^2/s in ~2.3 s
 MINI = {
     "hopper": {"W": 120.0, "W_o": 24.0, "H": 150.0, "Q": 4000.0, "delta": 6.0},

@@ -77,8 +77,10 @@ from femseg.meshes.hopper_material import build_material_domain, interface_wall_
 from femseg.motion import Fixed, MeshMotion, Prescribed, Sliding, quality
 from femseg.output import FieldWriter, OutputDir, atomic_write_bytes, new_figure
 from femseg.problem import MovingProblem, RemeshPolicy
-from femseg.scenes.mixture_input import build_mixture, mixture_section, scoped
-from femseg.segregation import DensitySegregation, SizeSegregation
+from femseg.scenes.base import SceneRun
+from femseg.scenes.mixture_input import (
+    build_mixture, mixture_section, scoped, segregation_matrix, segregation_section,
+)
 from femseg.species import PicardOptions, SpeciesSystem
 from femseg.timestepping import StepControl, TimeStepper
 
@@ -117,12 +119,7 @@ SCHEMA = Section(
         doc="geometry and kinematics (fig. 5.1, §5.3)",
     ),
     _mixture(),
-    Section(
-        "segregation",
-        Field("B", float, default=0.26, lo=0.0, lo_open=True, doc="eq. 5.3"),
-        Field("C_D", float, default=0.081, lo=0.0, lo_open=True, doc="eq. 3.12 (density)"),
-        Field("enabled", bool, default=True, doc="false: advection-diffusion only"),
-    ),
+    segregation_section(doc="segregation length S, eq. 5.3 (size) or 3.12 (density)"),
     Section(
         "initial",
         Field("state", str, default="mixed", choices=("mixed", "file"),
@@ -240,14 +237,8 @@ def build_model(config: Mapping[str, Any]) -> DischargeModel:
     mix = build_mixture(m)
     if mix.n < 2:
         raise FemsegError("mixture", "a single species does not segregate", "two or more species")
-    if m.property == "size":
-        S = SizeSegregation(B=s.B).matrix(mix.values, allow_extrapolation=True, field="mixture")
-        d_bar_mm = mix.mean()
-    else:
-        S = DensitySegregation(d=m.d, C_D=s.C_D).matrix(mix.values, allow_extrapolation=True,
-                                                        field="mixture")
-        d_bar_mm = m.d
-    S = np.asarray(S, dtype=float) * MM if s.enabled else np.zeros((mix.n, mix.n))
+    d_bar_mm = mix.mean() if m.property == "size" else m.d
+    S = segregation_matrix(s, mix.values, property=m.property, d=m.d) * MM
     d_bar = d_bar_mm * MM
     hopper = HopperGeometry(W=hp.W * MM, W_o=hp.W_o * MM, beta_deg=hp.beta,
                             H_v=(hp.H - H_c) * MM)
@@ -878,8 +869,6 @@ def run(config: Mapping[str, Any], out: OutputDir, *, comm: MPI.Comm, quiet: boo
     Returns:
         The summary dictionary (also written to ``summary.json``).
     """
-    from femseg.scenes.base import SceneRun
-
     p = config if isinstance(config, Params) else validate(config, SCHEMA)
     nm, rn, init = p.numerics, p.run, p.initial
     start, cpu = time.perf_counter(), time.process_time()

@@ -896,6 +896,12 @@ def run(config: Mapping[str, Any], out: OutputDir, *, comm: MPI.Comm, quiet: boo
         if rn.t_end is None:
             srun.applied_default("run.t_end", t_end, how="layer bottom one h_layer above the "
                                  "outlet (as far as the geometry allows)")
+        if nm.h_centre is None:
+            srun.applied_default("numerics.h_centre", sim.mesh_options["h_centre"] / MM,
+                                 how="h_layer")
+        if nm.centre_width is None:
+            srun.applied_default("numerics.centre_width", sim.mesh_options["centre_width"] / MM,
+                                 how="delta/2")
         maps = sorted({t for t in rn.times if t <= t_end})
         layers = sorted({t for t in rn.layer_times if t <= t_end})
         outputs = sorted(set(maps) | set(layers))

@@ -573,8 +573,9 @@ class HopperDischarge:
 
     def stepper(self, dt: float, *, checkpoint=None, state_getter=None,
                 state_setter=None) -> TimeStepper:
-        """A fixed-step driver of the problem."""
-        return TimeStepper(self.problem, StepControl(scheme=self.scheme, dt=dt),
+        """A fixed-step driver of the problem (its mesh motion and remeshing timed)."""
+        return TimeStepper(_TimedProblem(self.problem, self.timers),
+                           StepControl(scheme=self.scheme, dt=dt),
                            checkpoint=checkpoint, state_getter=state_getter,
                            state_setter=state_setter)
 
@@ -603,11 +604,6 @@ class HopperDischarge:
         z = line + (g.half_width - x) * g.tan_eta
         values = _evaluate(self.mean_function(), np.column_stack([x.ravel(), z.ravel()]))
         return xt, zt, values.reshape(XT.shape)
-
-    def outlet_composition(self, fluxes: np.ndarray) -> np.ndarray:
-        """Volume fractions of a discharged increment of species volumes."""
-        total = np.sum(fluxes)
-        return fluxes / total if total > 0 else np.full(self.model.n, np.nan)
 
     def gather_triangles(self) -> tuple[np.ndarray, np.ndarray] | tuple[None, None]:
         """Owned cells' vertex coordinates ``(n, 3, 2)`` and a_bar ``(n, 3)`` on rank 0."""
@@ -949,9 +945,7 @@ def run(config: Mapping[str, Any], out: OutputDir, *, comm: MPI.Comm, quiet: boo
             state.clear()
             state.update(meta)
 
-        timed = _TimedProblem(sim.problem, sim.timers)
-        stepper = TimeStepper(timed, StepControl(scheme=nm.scheme, dt=nm.dt),
-                              checkpoint=srun.checkpoint_policy(every=rn.checkpoint_every),
+        stepper = sim.stepper(nm.dt, checkpoint=srun.checkpoint_policy(every=rn.checkpoint_every),
                               state_getter=get_state, state_setter=set_state)
         bar = srun.progress(max(1, math.ceil(t_end / nm.dt)), label="hopper")
         stats = stepper.run(t_end, outputs=outputs, on_output=on_output, on_step=on_step,

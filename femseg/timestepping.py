@@ -65,6 +65,12 @@ __all__ = ["SCHEME_ORDER", "CheckpointPolicy", "StepControl", "TimeStepper"]
 SCHEME_ORDER = {"euler": 1, "cn": 2, "bdf2": 2}
 """Temporal order of accuracy of each one-step scheme of the core."""
 
+MAX_EXTRAPOLATION_RATIO = 4.0
+"""The Picard guess extrapolates the last two levels linearly, C* = C^n + (h/h_prev)(C^n -
+C^{n-1}), only while h/h_prev <= 4: after a very short step (an output time or a switch just
+ahead) the ratio can reach 1e10 and would amplify round-off (measured: 1- and 2-rank hopper runs
+drifting apart from 1e-12 to 3e-7); beyond it the guess is C^n."""
+
 StateGetter = Callable[[], tuple[dict[str, np.ndarray], dict[str, Any]]]
 StateSetter = Callable[[dict[str, np.ndarray], dict[str, Any]], None]
 
@@ -223,8 +229,9 @@ class TimeStepper:
         self.problem.prepare(t, h, scheme)
         system = self.system
         guess = None
-        if clock.counters.steps > 0 and clock.h_prev > 0.0:
-            guess = system.C_old + (h / clock.h_prev) * (system.C_old - system.C_older)
+        ratio = h / clock.h_prev if clock.h_prev > 0.0 else math.inf
+        if clock.counters.steps > 0 and ratio <= MAX_EXTRAPOLATION_RATIO:
+            guess = system.C_old + ratio * (system.C_old - system.C_older)
         system.dt.value = h
         linear_before = system.linear_iterations
         clock.counters.picard += system.solve(scheme=scheme, guess=guess)

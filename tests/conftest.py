@@ -1,5 +1,6 @@
 """Shared pytest fixtures and the ``skip_in_parallel`` marker (run on 1 and 2 MPI ranks)."""
 
+import femseg  # noqa: F401  (first: pins BLAS/OpenMP to one thread before NumPy loads)
 import dolfinx_solver  # noqa: F401  (must precede dolfinx / petsc4py)
 
 import gc

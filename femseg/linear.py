@@ -10,6 +10,11 @@ of a step) and ``a_update`` cheap and changing (a species' segregation term), th
 ``A = A_base + A_update`` (:meth:`LinearSolver.update_matrix`: a matrix copy plus the assembly of
 ``a_update`` only). With ``precondition_with_base`` the iterative preconditioner is built from
 ``A_base`` once and reused for every species and Picard iteration.
+
+Importing this module applies :func:`femseg.communicators.patch_singledispatchmethod_cache`: on
+CPython 3.13.0/3.13.1 every UFL derivative expansion (``ufl.lhs``/``ufl.rhs``, form compilation)
+otherwise keeps its forms, function spaces and DOLFINx mesh alive for good, and a parallel
+process that builds ~100 species systems runs out of MPI communicators.
 """
 
 from __future__ import annotations
@@ -24,7 +29,10 @@ from dolfinx import fem
 from dolfinx.fem import petsc as fem_petsc
 from petsc4py import PETSc
 
+from femseg.communicators import patch_singledispatchmethod_cache
 from femseg.errors import FemsegError
+
+patch_singledispatchmethod_cache()
 
 _prefix_counter = itertools.count()
 
@@ -102,9 +110,10 @@ class LinearSolver:
         if precondition_with_base and self.A_base is not None and krylov:
             self.ksp.setOperators(self.A, self.A_base)
         self.iterations = 0
-        # Destroy the PETSc objects explicitly when the solver is dropped: left to petsc4py's
-        # garbage handling, a parallel KSP keeps its preconditioner's sub-communicators, and a
-        # process creating many solvers runs out of MPI communicators (2048 in MPICH).
+        # Destroy the PETSc objects explicitly when the solver is dropped: left to petsc4py, a
+        # parallel object goes to a deferred-destruction list on the mesh's communicator that
+        # nothing empties once the mesh is gone, pinning one MPI communicator per mesh
+        # (femseg.communicators, mechanism 2).
         self._finalizer = weakref.finalize(self, destroy_petsc_objects, self.ksp, self.A, self.b,
                                            self.A_base)
 
@@ -149,7 +158,8 @@ class LinearSolver:
             rhs: an already assembled right-hand side (default: assemble ``L`` now).
 
         Raises:
-            FemsegError: if the KSP does not converge (field ``numerics.linear_solver``).
+            FemsegError: if the KSP does not converge (field ``numerics.linear_solver``), or meets
+                a NaN/inf (field ``numerics``, as a non-finite concentration).
         """
         if reassemble_matrix:
             self.update_matrix() if self.a_update is not None else self.assemble_matrix()
@@ -157,6 +167,14 @@ class LinearSolver:
             rhs = self.assemble_vector()
         self.ksp.solve(rhs, out.x.petsc_vec)
         reason = self.ksp.getConvergedReason()
+        if reason == PETSc.KSP.ConvergedReason.DIVERGED_NANORINF:
+            # the data were not finite: no solver setting helps (same field as the species check)
+            raise FemsegError(
+                "numerics",
+                f"a non-finite value (NaN/inf) reached the linear solve (KSP {self.ksp.getType()}, "
+                "reason DIVERGED_NANORINF)",
+                "finite data: a finer mesh or smaller step for this Peclet number",
+            )
         if reason <= 0:
             raise FemsegError(
                 "numerics.linear_solver",

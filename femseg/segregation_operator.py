@@ -81,7 +81,9 @@ def _coo_matrix(csr, comm, rows: np.ndarray, cols: np.ndarray) -> PETSc.Mat:
     A.setSizes(((row_map.size_local, row_map.size_global),
                 (col_map.size_local, col_map.size_global)))
     A.setType(PETSc.Mat.Type.AIJ)
-    A.setLGMap(_lgmap(row_map, comm), _lgmap(col_map, comm))
+    maps = _lgmap(row_map, comm), _lgmap(col_map, comm)
+    A.setLGMap(*maps)
+    destroy_petsc_objects(*maps)  # A holds its own references
     A.setPreallocationCOOLocal(rows.astype(PETSc.IntType), cols.astype(PETSc.IntType))
     return A
 

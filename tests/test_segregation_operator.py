@@ -52,7 +52,9 @@ def test_map_reproduces_the_assembled_segregation_term(supg_tau):
         difference = solver.A.copy()
         difference.axpy(-1.0, operator.A)
         assert difference.norm() < 1e-13 * solver.A.norm()
+        difference.destroy()  # left to petsc4py it would pin a communicator of the mesh
     base = solver.A_base.copy()
     base.axpy(-1.0, operator.P)
     assert base.norm() < 1e-13 * solver.A_base.norm()
+    base.destroy()
     assert operator.colours < 30

@@ -63,13 +63,18 @@ def test_picard_non_convergence():
     assert "1 iterations" in str(info.value)
 
 
-def test_nan_in_state():
-    """A NaN in the previous level is reported as a non-finite concentration, not a PETSc error."""
-    system = column_system()
+@pytest.mark.parametrize("dim", [1, 2], ids=["direct-1d", "krylov-2d"])
+def test_nan_in_state(dim):
+    """A NaN in the previous level is reported as a non-finite concentration (field ``numerics``)
+    by every solver path: LU returns NaN (the species check), a Krylov solve stops with
+    DIVERGED_NANORINF (the linear solver's check), not as a divergence to be fixed by solver
+    settings (``numerics.linear_solver``)."""
+    system = column_system(dim=dim)
     system.C_old[system.n_owned // 2, 0] = np.nan
     with pytest.raises(FemsegError) as info:
         system.solve()
-    assert info.value.field.startswith("numerics")
+    assert info.value.field == "numerics"
+    assert "non-finite" in str(info.value)
 
 
 def test_linear_solver_divergence():
@@ -78,8 +83,6 @@ def test_linear_solver_divergence():
     with pytest.raises(FemsegError) as info:
         system.solve()
     assert info.value.field == "numerics.linear_solver"
-
-
 
 
 @pytest.mark.parametrize(

@@ -6,21 +6,23 @@ the rest of the process; a remeshing run or a test session creates hundreds of m
 
 Two mechanisms keep communicators alive, both measured on 2 ranks (``tests/test_communicators.py``):
 
-1. CPython 3.13.0 and 3.13.1 (gh-127750): ``functools.singledispatchmethod`` caches the bound
-   method of every instance in a ``WeakKeyDictionary`` whose value (a closure over the instance)
-   keeps the key alive, so no instance that ever called such a method is freed. UFL's DAG
-   traversers are such instances (``ufl.algorithms.apply_derivatives.DerivativeRuleDispatcher``,
-   run by ``ufl.lhs``/``ufl.rhs``/``ufl.system``, ``expand_derivatives`` and form compilation); each
+1. CPython 3.13 before the fix of gh-127750 (3.13.0 here, the pyenv build the bootstrap picks):
+   ``functools.singledispatchmethod`` caches the bound method of every instance in a
+   ``WeakKeyDictionary`` whose value (a closure over the instance) keeps the key alive, so no
+   instance that ever called such a method is freed. UFL's DAG traversers are such instances
+   (``ufl.algorithms.apply_derivatives.DerivativeRuleDispatcher``, run by ``ufl.lhs``/``ufl.rhs``/
+   ``ufl.system``, ``expand_derivatives`` and form compilation on a JIT cache miss); each
    keeps its memo of UFL expressions, hence the Arguments, FunctionSpaces and the DOLFINx mesh
-   they belong to, forever. Measured: a tumbler problem built, stepped and dropped cost 20
-   communicators on the precomputed path and 21 on the whole-form path (about 100 problems to
-   exhaustion); none on Python 3.12.1 or with :func:`patch_singledispatchmethod_cache`.
+   they belong to, forever. Measured on 2 ranks: a tumbler problem built, stepped and dropped
+   cost 20 communicators on the precomputed path and 21 on the whole-form path (about 100
+   problems to exhaustion); none on Python 3.12.1 or with :func:`patch_singledispatchmethod_cache`.
    Importing :mod:`femseg.linear` applies the patch (so every species system has it).
 2. petsc4py defers the destruction of a parallel PETSc object dropped without ``destroy()`` into a
    garbage list kept on its communicator, emptied only by ``PETSc.garbage_cleanup(comm)``. An
    object created on a DOLFINx mesh communicator (``dolfinx.fem.petsc.create_matrix``,
    ``assemble_vector``, ``PETSc.Mat().create(mesh.comm)``, ...) therefore pins PETSc's inner
-   duplicate of that communicator once the mesh is gone: one communicator per mesh, for good
+   duplicate of that communicator once the mesh is gone: one or two communicators per mesh
+   (measured), for good
    (``PETSc.garbage_cleanup(MPI.COMM_WORLD)`` does not reach it). Destroy such objects explicitly
    (femseg's solvers do, :func:`femseg.linear.destroy_petsc_objects`), or call
    :func:`petsc_garbage_cleanup` with the mesh communicator before the mesh is dropped.
@@ -62,11 +64,12 @@ def _cache_keeps_instances() -> bool:
 def patch_singledispatchmethod_cache() -> bool:
     """Stop ``functools.singledispatchmethod`` from keeping its instances alive (gh-127750).
 
-    On interpreters with the leaking per-instance cache (CPython 3.13.0, 3.13.1) the descriptor's
-    cache is switched off on every access, which is the behaviour of Python 3.12: results are
-    unchanged, each call builds its small dispatch closure again (no measurable cost in form
-    compilation). Entries cached before the patch are released on the next access. Elsewhere
-    nothing is changed. Idempotent; safe to call from any module at import time.
+    On interpreters whose cache keeps instances alive (tested, not assumed from the version) the
+    descriptor's cache is switched off on every access, which is the behaviour of Python 3.12:
+    each access builds its small dispatch closure again (measured: 44 instead of 42 ms of CPU to
+    build and step a small species system), and equal-comparing instances no longer share a
+    cached method (the other half of gh-127750). Entries cached before the patch are released on
+    the next access. Elsewhere nothing is changed. Idempotent; safe to call at import time.
 
     Returns:
         True if the patch is in effect, False if the interpreter does not need it.
@@ -83,7 +86,7 @@ def patch_singledispatchmethod_cache() -> bool:
 
     @functools.wraps(get)
     def uncached_get(self, obj, cls=None):
-        self._method_cache = None  # 3.13.0/3.13.1 skip the cache when it is None
+        self._method_cache = None  # the leaking implementation skips its cache when None
         return get(self, obj, cls)
 
     uncached_get._femseg_uncached = True
@@ -102,6 +105,8 @@ def free_communicators(comm: MPI.Comm | None = None, *, limit: int = 4096) -> in
     MPICH's communicator (context id) pool is per process, so the default ``MPI.COMM_SELF``
     measures it locally, without communication, in about 0.03 s at MPICH's limit; with a
     parallel ``comm`` the call is collective and gives the smallest count over its ranks.
+    MPICH creates one sub-communicator at the first reduction on a communicator (kept until it is
+    freed): compare counts taken after one.
 
     Args:
         comm: communicator to duplicate (default ``MPI.COMM_SELF``).

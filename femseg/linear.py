@@ -12,9 +12,9 @@ of a step) and ``a_update`` cheap and changing (a species' segregation term), th
 ``A_base`` once and reused for every species and Picard iteration.
 
 Importing this module applies :func:`femseg.communicators.patch_singledispatchmethod_cache`: on
-CPython 3.13.0/3.13.1 every UFL derivative expansion (``ufl.lhs``/``ufl.rhs``, form compilation)
-otherwise keeps its forms, function spaces and DOLFINx mesh alive for good, and a parallel
-process that builds ~100 species systems runs out of MPI communicators.
+CPython 3.13.0 every UFL derivative expansion (``ufl.lhs``/``ufl.rhs``/``ufl.system``) otherwise
+keeps its forms, function spaces and DOLFINx mesh alive for good, and a parallel process that
+builds ~100 species systems runs out of MPI communicators.
 """
 
 from __future__ import annotations

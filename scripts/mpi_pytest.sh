@@ -14,6 +14,8 @@ rm -f .pytest-rank*.log
 ' "$VENV/bin/python" "$@"
 status=$?
 if [ $status -ne 0 ]; then
-  for f in .pytest-rank*.log; do [ -f "$f" ] && { echo "---- $f (tail) ----"; tail -n 40 "$f"; }; done
+  for f in .pytest-rank*.log; do
+    [ -f "$f" ] && { echo "---- $f (tail) ----"; tail -n 40 "$f"; }
+  done
 fi
 exit $status

@@ -11,13 +11,13 @@ kept alive by the CPython 3.13.0 ``singledispatchmethod`` cache, see
 * a PETSc object left to petsc4py on a mesh communicator costs nothing once
   ``petsc_garbage_cleanup(mesh.comm)`` runs before the mesh goes (and, on 2 ranks, is lost for
   good without it: the behaviour the module documents);
-* 400 tumbler-like systems (new mesh, P2 stream-function velocity, layer indicator, SUPG along the
+* 300 tumbler-like systems (new mesh, P2 stream-function velocity, layer indicator, SUPG along the
   bulk velocity, precomputed segregation maps on both sides of the step), each stepped twice, and
-  100 remesh cycles (new mesh and spaces, a harmonic-extension solver built through
-  ``ufl.system``, a whole-form Crank–Nicolson species system, the state moved from the previous
-  mesh by non-matching interpolation) leave the number of free communicators where it started
-  once garbage is collected, and never let it fall by more than ``PENDING`` (objects in
-  reference cycles awaiting Python's collector) on the way.
+  200 remesh cycles (new mesh and spaces, a harmonic-extension solver built through
+  ``ufl.system``, a Crank–Nicolson species system (whole-form or split assembly), the state
+  moved from the previous mesh by non-matching interpolation) leave the number of free
+  communicators where it started once garbage is collected, and never let it fall by more than
+  ``PENDING`` (objects in reference cycles awaiting Python's collector) on the way.
 """
 
 import dolfinx_solver  # noqa: F401  (must precede dolfinx)
@@ -32,6 +32,7 @@ from dolfinx import mesh as dmesh
 from dolfinx.fem import petsc as fem_petsc
 from mpi4py import MPI
 
+from femseg import communicators
 from femseg.communicators import free_communicators, petsc_garbage_cleanup
 from femseg.domain import rectangle_domain
 from femseg.forms.transport import TransportTerms
@@ -39,11 +40,12 @@ from femseg.kinematics.base import StreamFunctionFlow
 from femseg.linear import LinearSolver
 from femseg.species import PicardOptions, SpeciesSystem
 
-SYSTEMS = 400  # tumbler-like species systems
-REMESHES = 100  # remesh cycles
+SYSTEMS = 300  # tumbler-like species systems
+REMESHES = 200  # remesh cycles
 # Communicators allowed in use mid-loop: meshes in reference cycles wait for Python's cyclic
-# collector (measured: 9 with 2-rank tumbler problems, 4-8 here). A leak of one communicator per
-# problem exceeds it within 60 problems; the old leak (20 per problem) within 3.
+# collector (measured, steady over the loop: 15 (1 rank) / 17 (2 ranks) with these systems, 7 / 9
+# in the remesh loop, 9 with 2-rank tumbler problems). A leak of one communicator per problem
+# fails the check at 100 problems; the old leak (20 per problem) the first check.
 PENDING = 60
 CHECK_EVERY = 50
 S = np.array([[0.0, 0.6, 1.0], [-0.6, 0.0, 0.5], [-1.0, -0.5, 0.0]])
@@ -51,6 +53,7 @@ S = np.array([[0.0, 0.6, 1.0], [-0.6, 0.0, 0.5], [-1.0, -0.5, 0.0]])
 
 def _free(comm) -> int:
     """Free communicators of the poorest rank (each rank counts its own pool)."""
+    comm.allreduce(0, op=MPI.MIN)  # MPICH makes a sub-communicator at a first reduction, once
     return comm.allreduce(free_communicators(), op=MPI.MIN)
 
 
@@ -77,6 +80,7 @@ def test_counter_sees_every_duplicate(comm):
 
 def test_derivative_expansion_frees_the_mesh(comm):
     """CPython 3.13.0's singledispatchmethod cache kept every UFL rule dispatcher (and mesh)."""
+    assert not communicators._cache_keeps_instances()  # patched on import of femseg.linear
     msh = dmesh.create_unit_square(comm, 2, 2)
     V = fem.functionspace(msh, ("Lagrange", 1))
     f = fem.Function(V)
@@ -163,8 +167,8 @@ def _remesh_cycle(comm, k: int, previous: fem.Function | None) -> tuple[fem.Func
 
     Returns the first species on the new mesh and the sum-c drift of its step.
     """
-    n = 3 + k % 2  # the mesh changes every cycle
-    system = _tumbler_like(comm, assembly="whole", scheme="cn", n=n,
+    n = 3 + k % 2  # the mesh changes every cycle; whole-form and split assembly alternate
+    system = _tumbler_like(comm, assembly=("whole", "split")[k % 2], scheme="cn", n=n,
                            picard=PicardOptions(tol=1e-11))
     V = system.V
     msh = V.mesh
@@ -194,8 +198,8 @@ def _remesh_cycle(comm, k: int, previous: fem.Function | None) -> tuple[fem.Func
 
 
 def test_many_remesh_cycles(comm):
-    state, _ = _remesh_cycle(comm, 0, None)  # compile every form; first-use caches of the
-    state, _ = _remesh_cycle(comm, 1, state)  # non-matching interpolation (one communicator)
+    state, _ = _remesh_cycle(comm, 0, None)  # compile every form, including those of the
+    state, _ = _remesh_cycle(comm, 1, state)  # non-matching interpolation
     del state
     start = _settled(comm)
     state, drifts = None, []

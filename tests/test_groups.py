@@ -61,12 +61,13 @@ def test_modulated_heap_fig_4_2_groups_predict_each_other():
     # prediction depends on the exponents of q, t, delta in tau and of delta in Lambda, not on L
     # (tau fixes delta_j L; Lambda_s/Lambda_f = (delta_f/delta_s)^2) nor on constant factors.
     q_f, t_f, q_s, t_s = 2360.0, 5.0, 200.0, 20.0
-    for L in (500.0, 690.0):  # unknown; W = 690 mm bounds it
+    for L in (500.0, 690.0):  # not printed; of the order of the heap width W = 690 mm
         delta_f = _invert(lambda d: groups.duty_time(t_f, q_f, d, L), 2.0, 1e-3, 1e3)
         delta_s = _invert(lambda d: groups.duty_time(t_s, q_s, d, L), 1.6, 1e-3, 1e3)
         S = _invert(lambda s: groups.lambda_heap(s, L, delta_f), 0.65, 1e-6, 1e3)
         # Printed to two digits: q_s 2.0 (2.5 %), tau_s 1.6 (3.1 %), tau_f 2(.0) (2.5 %) enter
-        # squared, Lambda_f 0.65 (0.8 %): up to 17 % in Lambda_s. Predicted: 0.65 x 2.36^2 = 3.620, -2.4 %.
+        # squared, Lambda_f 0.65 (0.8 %): up to 17 % in Lambda_s. Predicted: 0.65 x 2.36^2 =
+        # 3.620, 2.4 % below the printed 3.71.
         assert groups.lambda_heap(S, L, delta_s) == pytest.approx(3.71, rel=0.17)
         assert groups.lambda_heap(S, L, delta_s) == pytest.approx(0.65 * 2.36**2, rel=1e-12)
         # the thinner slow layer: delta_f / delta_s = (q_f t_f / tau_f) / (q_s t_s / tau_s)

@@ -383,7 +383,9 @@ def _with_metadata(terms: TransportTerms, metadata: dict) -> TransportTerms:
     """Return ``terms`` with its dx/ds measures carrying explicit quadrature metadata."""
     from dataclasses import replace
 
-    return replace(terms, dx=terms.dx(metadata=metadata), ds=terms.ds(metadata=metadata))
+    seg = None if terms.segregation_dx is None else terms.segregation_dx(metadata=metadata)
+    return replace(terms, dx=terms.dx(metadata=metadata), ds=terms.ds(metadata=metadata),
+                   segregation_dx=seg)
 
 
 class SpeciesIntegrals:

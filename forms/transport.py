@@ -158,6 +158,10 @@ class TransportTerms:
             needed by ``bdf2`` on a moving mesh; None otherwise.
         dx: cell measure (with quadrature degree set by :func:`species_step_form`).
         ds: exterior facet measure carrying facet tags.
+        segregation_dx: measure of the Galerkin segregation terms, restricted to the cells where
+            ``layer_indicator`` can be nonzero (e.g. ``domain.dx(degree=q)(layer_id)``); None:
+            ``dx``. Exact (chi = 0 elsewhere) and cheaper where the layer is a fraction of the
+            mesh (hopper: ~20 % of the cells, the segregation assembly ~40 % of a step).
         outflow: facet-tag ids where the advective flux ((u - u_m).n) c leaves.
         inflow: facet-tag ids where the advective flux ((u - u_m).n) c_in enters.
         supg: ``"full"``, ``"bulk"`` or ``"off"`` (see the module docstring).
@@ -176,6 +180,7 @@ class TransportTerms:
     mesh_velocity_prev: ufl.core.expr.Expr | None = None
     dx: ufl.Measure
     ds: ufl.Measure
+    segregation_dx: ufl.Measure | None = None
     outflow: tuple[int, ...] = ()
     inflow: tuple[int, ...] = ()
     supg: str = "full"
@@ -303,6 +308,19 @@ def diffusion_tensor(terms: TransportTerms) -> ufl.core.expr.Expr:
     return terms.diffusivity * (chi * normal + (1.0 - chi) * identity)
 
 
+def _segregation_measure(terms: TransportTerms) -> ufl.Measure:
+    """Cells of the Galerkin segregation terms: ``segregation_dx`` or the whole ``dx``."""
+    return terms.dx if terms.segregation_dx is None else terms.segregation_dx
+
+
+def _segregation_flux_term(c, v, terms: TransportTerms, wp) -> ufl.Form | int:
+    """-c chi w_p n_hat . grad v, the Galerkin segregation flux (eq. 3.1); 0 without segregation."""
+    if isinstance(wp, int | float) and wp == 0:
+        return 0
+    flux = terms.layer_indicator * wp * terms.normal
+    return -c * ufl.dot(flux, ufl.grad(v)) * _segregation_measure(terms)
+
+
 def _flux_velocity(terms: TransportTerms, wp: ufl.core.expr.Expr) -> ufl.core.expr.Expr:
     """b = u + chi w_p n_hat: the velocity carrying species mass (eq. 3.1)."""
     return terms.velocity + terms.layer_indicator * wp * terms.normal
@@ -326,15 +344,16 @@ def galerkin_operator(c, v, terms: TransportTerms, data: SpeciesData, wp, *,
     """
     dx, ds = terms.dx, terms.ds
     n = ufl.FacetNormal(v.ufl_function_space().mesh)
-    b = _flux_velocity(terms, wp)
+    u = terms.velocity
     K = diffusion_tensor(terms)
     mapped = []
     for w, cof in () if ale is None else ale.flux:
         if cof is None:
-            b = b - w
+            u = u - w
         else:
             mapped.append(c * ufl.dot(w, cof * ufl.grad(v)) * dx)
-    G = -c * ufl.dot(b, ufl.grad(v)) * dx + ufl.inner(K * ufl.grad(c), ufl.grad(v)) * dx
+    G = (-c * ufl.dot(u, ufl.grad(v)) * dx + ufl.inner(K * ufl.grad(c), ufl.grad(v)) * dx
+         + _segregation_flux_term(c, v, terms, wp))
     for term in mapped:
         G += term
     un = declared_normal_velocity(terms, n, ale)
@@ -384,7 +403,7 @@ def segregation_operator(c, v, terms: TransportTerms, wp, *, supg_weight=None):
     mesh the segregation flux is assembled on the same configuration as the rest of the step).
     """
     flux = terms.layer_indicator * wp * terms.normal
-    G = -c * ufl.dot(flux, ufl.grad(v)) * terms.dx
+    G = -c * ufl.dot(flux, ufl.grad(v)) * _segregation_measure(terms)
     if supg_weight is not None:
         G += ufl.div(flux * c) * supg_weight * terms.dx
     return G

@@ -29,8 +29,10 @@ def _collect_and_sync():
     """Free DOLFINx/PETSc objects and synchronise ranks after every test.
 
     petsc4py defers the destruction of parallel objects found by the garbage collector;
-    ``garbage_cleanup`` destroys them collectively, so a long parallel session does not run out of
-    MPI communicators (each leaked object holds some).
+    ``garbage_cleanup(COMM_WORLD)`` destroys those created on the world communicator. Objects
+    created on a mesh's own communicator are reached only by ``garbage_cleanup(mesh.comm)``
+    (:func:`femseg.communicators.petsc_garbage_cleanup`): tests destroy such PETSc objects
+    explicitly (``.copy()``, ``fem.petsc.assemble_*`` results), as femseg's solvers do.
     """
     yield
     gc.collect()

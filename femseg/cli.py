@@ -25,6 +25,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import signal
 import sys
 import traceback
 from collections.abc import Callable, Sequence
@@ -175,8 +176,14 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _terminate(signum: int, frame: object) -> None:
+    """SIGTERM (a batch system's time limit, ``kill``) ends a run like Ctrl-C: "interrupted"."""
+    raise KeyboardInterrupt(f"terminated by signal {signum}")
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the ``femseg`` command line; return the exit status (0, 2, 3 or 130, see above)."""
+    signal.signal(signal.SIGTERM, _terminate)
     parser = build_parser()
     try:
         args = parser.parse_args(_join_values(sys.argv[1:] if argv is None else argv))

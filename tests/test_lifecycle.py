@@ -246,6 +246,26 @@ def test_killed_run_leaves_a_recognisably_stale_summary(tmp_path):
     assert state["process"]["pid"] == proc.pid
 
 
+@pytest.mark.skip_in_parallel(reason="spawns a process itself")
+def test_sigterm_ends_interrupted(tmp_path):
+    """A batch system's time limit (SIGTERM) ends the run "interrupted", resumable."""
+    scene = _scene(tmp_path, {"at": "sleep"})
+    out = tmp_path / "out"
+    proc = subprocess.Popen([sys.executable, "-c", CLI, "run", str(scene), "--out", str(out),
+                             "--quiet"], env=_env(), stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 60
+        while not (out / "steps" / "0.txt").is_file():
+            assert time.monotonic() < deadline and proc.poll() is None
+            time.sleep(0.05)
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        proc.kill()
+    assert proc.returncode == 130 and "femseg: interrupted:" in err, err
+    assert json.loads((out / "summary.json").read_text())["status"] == "interrupted"
+
+
 @pytest.mark.skip_in_parallel(reason="spawns mpirun -n 2 itself")
 def test_ctrl_c_under_mpirun_ends_interrupted(tmp_path):
     scene = _scene(tmp_path, {"at": "sleep"})

@@ -52,6 +52,7 @@ def test_overwrite_refuses_another_producers_output(mpi_tmp_path, comm):
     with pytest.raises(FemsegError, match="holds the output of 'femseg run'"):
         make_run(mpi_tmp_path, comm, overwrite=True, producer="chute_fig24.py")
     assert (out.path / "summary.json").is_file()
+    comm.barrier()  # every rank looked before rank 0 replaces the directory
     make_run(mpi_tmp_path, comm, overwrite=True, producer="femseg run")
 
 
@@ -97,6 +98,7 @@ def test_files_are_readable_by_others(mpi_tmp_path, comm):
 def test_discard_if_unused(mpi_tmp_path, comm):
     out = make_run(mpi_tmp_path, comm)
     assert out.discard_if_unused() and not out.path.exists()
+    comm.barrier()  # every rank looked before rank 0 makes the directory again
     out = make_run(mpi_tmp_path, comm)
     out.write_text("x.csv", "a\n")
     assert not out.discard_if_unused() and out.path.is_dir()

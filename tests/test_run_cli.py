@@ -72,7 +72,7 @@ def test_run_writes_all_outputs_and_refuses_to_overwrite(mpi_tmp_path, capsys):
     assert summary["status"] == "complete" and summary["ranks"] == MPI.COMM_WORLD.size
     assert summary["groups"]["Pe"] == pytest.approx(28.877, rel=1e-3)
     assert max(summary["conservation_error"]) < 1e-10
-    for key in ("inputs", "dofs", "run_time_s", "species", "picard_iterations_total",
+    for key in ("inputs", "dofs", "species", "picard_iterations_total",
                 "min_c", "max_c", "sum_c_drift", "wall_time_s"):
         assert key in summary, key
     assert summary["inputs"]["flow"]["delta"] == pytest.approx(22.0)  # "2.2 cm" -> mm

@@ -514,6 +514,7 @@ class HopperDischarge:
             diffusivity=kin.diffusivity, diffusion=kin.diffusion,
             layer_indicator=kin.layer_indicator, mesh_velocity=ale.velocity,
             dx=domain.dx(degree=q), ds=domain.ds(degree=q),
+            segregation_dx=domain.dx(degree=q)(domain.regions["layer"]),
             outflow=domain.boundary_ids("outlet"), supg=self.supg, supg_time_term=False)
         V = fem.functionspace(domain.mesh, ("Lagrange", 1))
         return SpeciesSystem(V, terms, segregation=self.model.segregation, scheme=self.scheme,

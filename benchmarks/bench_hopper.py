@@ -102,9 +102,9 @@ def hopper_study(hs: list[float]) -> list[str]:
         ds = ufl.Measure("ds", domain=domain.mesh, subdomain_data=domain.facet_tags,
                          metadata={"quadrature_degree": 4})
         v, n = bulk.ufl_velocity(), ufl.FacetNormal(domain.mesh)
-        wall = ds(domain.markers["inclined_wall"])
+        wall = ds(domain.boundaries["inclined_wall"])
         normal = _norm(domain, ufl.dot(v, n), wall) / _norm(domain, ufl.sqrt(ufl.dot(v, v)), wall)
-        sym = ds(domain.markers["symmetry"])
+        sym = ds(domain.boundaries["symmetry"])
         symmetry = _norm(domain, v[0], sym) / _norm(domain, v[1], sym)
         V = bulk.w.function_space
         dofs = np.setdiff1d(fem.locate_dofs_topological(V, 1, domain.facets("inclined_wall")),

@@ -13,14 +13,19 @@ This script is the literate version of ``femseg run demos/tumbler.toml``:
    velocity from the stream function of (F.1)-(F.5), and rotate the tumbler with
    Crank–Nicolson (the seed's scheme), writing <a~> maps, the 45 deg radial profiles and the
    summary at 0, 1/4, 1/2 and 1 rotation, then until the pattern is steady;
-3. check the closed-domain budgets (every species' volume is conserved) and sum_i c_i = 1.
+3. report the run's checks: every species' volume is conserved (closed domain, to 1e-8), the
+   concentrations stay in [-1e-3, 1 + 1e-3], and sum_i c_i = 1 within the scene's stated
+   tolerance: the default one linearly implicit Picard sweep per step keeps sum_i c_i = 1 only to
+   O(dt^2) by design (about 2 dt^2, 1e-4 at dt~ = 0.0075), so the tolerance is 20 dt^2
+   (:func:`femseg.scenes.tumbler.sum_tolerance`); a run that fails a check ends "failed".
 
 Run::
 
     mpirun -n 2 python demos/tumbler.py [--scene demos/tumbler_bidisperse.toml] [--out DIR]
 
 With ``CI`` set the run shrinks to a coarse mesh, 4 species and a quarter rotation.
-A killed run continues with ``--resume`` (or ``femseg run --resume demos/tumbler.toml``).
+A killed run continues with ``--resume`` (or ``femseg run --resume demos/tumbler.toml``); an
+existing output directory is replaced only with ``--overwrite``.
 """
 
 import dolfinx_solver  # noqa: F401  (must precede dolfinx)
@@ -36,12 +41,13 @@ from mpi4py import MPI
 from femseg.config import validate
 from femseg.output import OutputDir
 from femseg.scenes import tumbler
+from femseg.scenes.tumbler_output import rotation_text
 
 HERE = Path(__file__).parent
 
 # A coarse, short variant for continuous integration (same physics, fewer species and steps).
 CI_OVERRIDES = {
-    "numerics": {"h_layer": 0.05, "h_bed": 0.1, "dt": 0.05},
+    "numerics": {"h_layer": 0.05, "h_bed": 0.1, "dt": 0.025},
     "run": {"rotations": [0.0, 0.25], "until_steady": False},
 }
 
@@ -62,6 +68,8 @@ def main() -> None:
     parser.add_argument("--scene", default=str(HERE / "tumbler.toml"))
     parser.add_argument("--out", default="runs/tumbler")
     parser.add_argument("--resume", action="store_true", help="continue from the last checkpoint")
+    parser.add_argument("--overwrite", action="store_true",
+                        help="replace an earlier femseg output directory")
     args = parser.parse_args()
     comm = MPI.COMM_WORLD
 
@@ -80,20 +88,19 @@ def main() -> None:
     if args.resume and (target / "summary.json").is_file():
         out = OutputDir(target.absolute(), comm)
     else:
-        out = OutputDir.create(target, overwrite=True, comm=comm)
+        out = OutputDir.create(target, overwrite=args.overwrite, comm=comm)
     summary = tumbler.run(params, out, comm=comm, resume=args.resume)
 
-    # 3. Checks: closed domain, so every species' volume is conserved; sum_i c_i stays 1.
-    assert summary["status"] == "complete"
-    assert summary["conservation"]["worst"] < 1e-8, summary["conservation"]
-    assert summary["sum_drift"] < 1e-6, summary["sum_drift"]
+    # 3. The run's checks (a failed one ends the run with status "failed" before this point).
     if comm.rank == 0:
+        for name, check in summary["checks"].items():
+            print(f"check {name}: {check['value']} (limit {check['limit']})")
         steady = summary["steady"]
-        when = f"after {steady['rotation']:g} rotations" if steady["detected"] else "not reached"
+        when = (f"after {rotation_text(steady['rotation'])}" if steady["detected"]
+                else "not reached")
         print(f"{summary['mesh']['dofs_total']} dofs, {summary['solver']['steps']} steps, "
-              f"run time {summary['run_time_s']:.1f} s; mass error "
-              f"{summary['conservation']['worst']:.1e}, sum-c drift {summary['sum_drift']:.1e}; "
-              f"steady state {when}; outputs in {out.path}")
+              f"run time {summary['run_time_s']:.1f} s; steady state ({steady['measure']} "
+              f"measure, tol {steady['tol']:g}) {when}; outputs in {out.path}")
 
 
 if __name__ == "__main__":

@@ -12,9 +12,13 @@ in the patch coordinates ``(xi, z)``, which is what lets :mod:`femseg.kinematics
 the discharge on every horizontal line. Grading refines geometrically towards the outlet (rows)
 and the centre line (columns).
 
-Facet tags (``HopperMesh.markers``): ``outlet``, ``inclined_wall``, ``vertical_wall``, ``top``,
-``symmetry`` (half domains), ``centre_line`` (interior facets of full domains) and, for the bin,
-``floor``. Cell tags: ``converging`` and ``vertical`` (hopper), ``bin`` (bin).
+Every builder returns a :class:`~femseg.domain.Domain` (gmsh on rank 0, a failure raised on every
+rank). Boundaries: ``outlet``, ``inclined_wall``, ``vertical_wall``, ``top``, ``symmetry`` (half
+domains) and, for the bin, ``floor``; interface: ``centre_line`` (interior facets of full
+domains); regions: ``converging`` and ``vertical`` (hopper), ``bin`` (bin). Only the parts a mesh
+has are named. ``domain.geometry`` is the :class:`HopperGeometry` or :class:`BinGeometry`;
+``domain.attrs`` holds ``half`` (the left half only) and ``x_max`` (``W/2`` or ``W``), see
+:func:`is_half`. Lengths in m (SI), as the kinematics of :mod:`femseg.kinematics.hopper`.
 """
 
 from __future__ import annotations
@@ -22,34 +26,22 @@ from __future__ import annotations
 import dolfinx_solver  # noqa: F401  (must precede dolfinx / petsc4py)
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import gmsh
 import numpy as np
-from dolfinx import mesh as dmesh
-from dolfinx.io import gmsh as gmshio
 from mpi4py import MPI
 
+from femseg.domain import Domain, gmsh_domain
 from femseg.errors import FemsegError, require_choice, require_positive, require_range
 
 __all__ = [
     "BinGeometry",
     "HopperGeometry",
-    "HopperMesh",
     "build_bin_mesh",
     "build_hopper_mesh",
+    "is_half",
 ]
-
-FACET_MARKERS = {
-    "outlet": 1,
-    "inclined_wall": 2,
-    "vertical_wall": 3,
-    "top": 4,
-    "symmetry": 5,
-    "centre_line": 6,
-    "floor": 7,
-}
-CELL_MARKERS = {"converging": 1, "vertical": 2, "bin": 3}
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -143,36 +135,9 @@ class BinGeometry:
         return np.zeros_like(np.asarray(z, dtype=float))
 
 
-@dataclass(slots=True, kw_only=True)
-class HopperMesh:
-    """A hopper or bin mesh with its tags, tag names and geometry.
-
-    Attributes:
-        mesh: the dolfinx mesh (triangles, ``gdim = 2``).
-        cell_tags, facet_tags: gmsh physical groups as meshtags.
-        markers: facet tag name -> value (only the names present in this mesh).
-        cell_markers: cell tag name -> value.
-        geometry: the :class:`HopperGeometry` or :class:`BinGeometry` it was built from.
-        half: ``True`` for the left half ``0 <= x <= W/2``.
-    """
-
-    mesh: dmesh.Mesh
-    cell_tags: dmesh.MeshTags
-    facet_tags: dmesh.MeshTags
-    markers: dict[str, int]
-    cell_markers: dict[str, int]
-    geometry: HopperGeometry | BinGeometry
-    half: bool
-    x_max: float = field(init=False)
-
-    def __post_init__(self) -> None:
-        self.x_max = 0.5 * self.geometry.W if self.half else self.geometry.W
-
-    def facets(self, name: str) -> np.ndarray:
-        """Local indices of the facets tagged ``name`` (empty if absent)."""
-        if name not in self.markers:
-            return np.empty(0, dtype=np.int32)
-        return self.facet_tags.find(self.markers[name])
+def is_half(domain: Domain) -> bool:
+    """True if ``domain`` is the left half ``0 <= x <= W/2`` of a hopper or bin."""
+    return bool(domain.attrs.get("half", False))
 
 
 def _graded_count(length: float, h: float, ratio: float) -> tuple[int, float]:
@@ -236,43 +201,20 @@ def _structured_patches(
             surfaces.setdefault(cell_names[j], []).append(surf)
     geo.synchronize()
     for name, surfs in surfaces.items():
-        gmsh.model.addPhysicalGroup(2, surfs, CELL_MARKERS[name], name=name)
+        gmsh.model.addPhysicalGroup(2, surfs, name=name)
     groups: dict[str, list[int]] = {}
     for (kind, i, j), name in boundary.items():
         line = hor[i, j] if kind == "h" else ver[i, j]
         groups.setdefault(name, []).append(abs(line))
     for name, lines in groups.items():
-        gmsh.model.addPhysicalGroup(1, lines, FACET_MARKERS[name], name=name)
+        gmsh.model.addPhysicalGroup(1, lines, name=name)
+    gmsh.model.mesh.generate(2)
 
 
-def _to_dolfinx(comm: MPI.Comm, build, geometry, half: bool) -> HopperMesh:
-    """Run ``build`` on rank 0 inside a gmsh session and distribute the mesh to all ranks."""
-    if comm.rank == 0:
-        initialized = gmsh.isInitialized()
-        if not initialized:
-            gmsh.initialize()
-        gmsh.option.setNumber("General.Terminal", 0)
-        gmsh.model.add("femseg_hopper")
-        try:
-            build()
-            gmsh.model.mesh.generate(2)
-        except Exception:
-            gmsh.model.remove()
-            raise
-    try:
-        data = gmshio.model_to_mesh(gmsh.model, comm, 0, gdim=2)
-    finally:
-        if comm.rank == 0:
-            names = [gmsh.model.getPhysicalName(d, t) for d, t in gmsh.model.getPhysicalGroups()]
-            gmsh.model.remove()
-            if not initialized:
-                gmsh.finalize()
-    names = comm.bcast(names if comm.rank == 0 else None, root=0)
-    markers = {n: FACET_MARKERS[n] for n in FACET_MARKERS if n in names}
-    cell_markers = {n: CELL_MARKERS[n] for n in CELL_MARKERS if n in names}
-    data.mesh.topology.create_connectivity(1, 2)
-    return HopperMesh(mesh=data.mesh, cell_tags=data.cell_tags, facet_tags=data.facet_tags,
-                      markers=markers, cell_markers=cell_markers, geometry=geometry, half=half)
+def _domain(comm: MPI.Comm, build, geometry: HopperGeometry | BinGeometry, half: bool) -> Domain:
+    """Run the patch builder on rank 0 and distribute the mesh (:func:`gmsh_domain`)."""
+    return gmsh_domain(build, comm=comm, model_name="femseg_hopper", geometry=geometry,
+                       attrs={"half": half, "x_max": 0.5 * geometry.W if half else geometry.W})
 
 
 def _check_mesh_options(h: float, grading_outlet: float, grading_centre: float, cell: str) -> None:
@@ -291,8 +233,8 @@ def build_hopper_mesh(
     grading_centre: float = 1.0,
     cell: str = "quadrilateral",
     comm: MPI.Comm = MPI.COMM_WORLD,
-) -> HopperMesh:
-    """Structured triangle mesh of the hopper (left half by default), §5.3.1.
+) -> Domain:
+    """Structured mesh of the hopper (left half by default), §5.3.1.
 
     Args:
         geometry: the hopper.
@@ -347,9 +289,9 @@ def build_hopper_mesh(
             boundary["v", i, j] = "vertical_wall"
     for j in range(last):
         boundary["v", 1, j] = "symmetry" if half else "centre_line"
-    return _to_dolfinx(comm, lambda: _structured_patches(corners, columns, rows, boundary, names,
-                                                         cell == "quadrilateral"),
-                       g, half)
+    return _domain(comm, lambda: _structured_patches(corners, columns, rows, boundary, names,
+                                                     cell == "quadrilateral"),
+                   g, half)
 
 
 def build_bin_mesh(
@@ -360,8 +302,8 @@ def build_bin_mesh(
     grading_outlet: float = 1.0,
     cell: str = "quadrilateral",
     comm: MPI.Comm = MPI.COMM_WORLD,
-) -> HopperMesh:
-    """Structured triangle mesh of the flat-bottomed bin; the slot edges are mesh nodes.
+) -> Domain:
+    """Structured mesh of the flat-bottomed bin; the slot edges are mesh nodes.
 
     Args:
         geometry: the bin.
@@ -392,6 +334,6 @@ def build_bin_mesh(
     else:
         boundary["v", 4, 0] = "vertical_wall"
         boundary["v", 2, 0] = "centre_line"
-    return _to_dolfinx(comm, lambda: _structured_patches(corners, columns, rows, boundary, ["bin"],
-                                                         cell == "quadrilateral"),
-                       g, half)
+    return _domain(comm, lambda: _structured_patches(corners, columns, rows, boundary, ["bin"],
+                                                     cell == "quadrilateral"),
+                   g, half)

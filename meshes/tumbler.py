@@ -15,58 +15,22 @@ set by the cusp and *decreases* with refinement (about 6 degrees for ``eps = 0.1
 
 from __future__ import annotations
 
-import math
-from dataclasses import dataclass, field
-
 import dolfinx_solver  # noqa: F401  (must precede dolfinx)
+
+import math
+
 import gmsh
 import numpy as np
 from dolfinx import mesh as dmesh
-from dolfinx.io import gmsh as gmshio
 from mpi4py import MPI
 
-from femseg.errors import require_choice, require_range
+from femseg.domain import Domain, gmsh_domain
+from femseg.errors import require_range
 
-__all__ = ["CELL_MARKERS", "FACET_MARKERS", "TumblerMesh", "build_tumbler_mesh", "min_angle"]
-
-_GMSH_OPTIONS = {
-    "General.Terminal": 0,
-    "Mesh.MeshSizeFromPoints": 0,
-    "Mesh.MeshSizeFromCurvature": 0,
-    "Mesh.MeshSizeExtendFromBoundary": 0,
-}
-
-CELL_MARKERS: dict[str, int] = {"layer": 1, "bed": 2}
-FACET_MARKERS: dict[str, int] = {"free_surface": 1, "wall": 2, "layer_bottom": 3}
+__all__ = ["build_tumbler_mesh", "min_angle"]
 
 
-@dataclass(frozen=True, slots=True, kw_only=True)
-class TumblerMesh:
-    """A tumbler mesh and its named tags.
-
-    Attributes:
-        mesh: the dolfinx mesh of the unit lower half disk.
-        cell_tags: ``layer`` (1) and ``bed`` (2) cells.
-        facet_tags: ``free_surface`` (1, ``z~ = 0``), ``wall`` (2, the arc) and
-            ``layer_bottom`` (3, interior interface ``z~ = -eps sqrt(1 - x~^2)``).
-        eps: layer thickness ratio ``delta0/R`` the interface was built with.
-        cell_markers: name -> cell tag.
-        facet_markers: name -> facet tag.
-    """
-
-    mesh: dmesh.Mesh
-    cell_tags: dmesh.MeshTags
-    facet_tags: dmesh.MeshTags
-    eps: float
-    cell_markers: dict[str, int] = field(default_factory=lambda: dict(CELL_MARKERS))
-    facet_markers: dict[str, int] = field(default_factory=lambda: dict(FACET_MARKERS))
-
-    def cells(self, name: str) -> np.ndarray:
-        """Local cell indices (owned and ghost) of the region ``name`` (``layer`` or ``bed``)."""
-        return self.cell_tags.find(self.cell_markers[require_choice("region", name, CELL_MARKERS)])
-
-
-def _build_geometry(eps: float, h_bed: float, h_layer: float) -> None:
+def _build(eps: float, h_bed: float, h_layer: float) -> None:
     occ = gmsh.model.occ
     left = occ.addPoint(-1.0, 0.0, 0.0)
     right = occ.addPoint(1.0, 0.0, 0.0)
@@ -88,11 +52,11 @@ def _build_geometry(eps: float, h_bed: float, h_layer: float) -> None:
     occ.synchronize()
 
     model = gmsh.model
-    model.addPhysicalGroup(2, [layer], CELL_MARKERS["layer"], name="layer")
-    model.addPhysicalGroup(2, [bed], CELL_MARKERS["bed"], name="bed")
-    model.addPhysicalGroup(1, [surface], FACET_MARKERS["free_surface"], name="free_surface")
-    model.addPhysicalGroup(1, wall, FACET_MARKERS["wall"], name="wall")
-    model.addPhysicalGroup(1, interface, FACET_MARKERS["layer_bottom"], name="layer_bottom")
+    model.addPhysicalGroup(2, [layer], name="layer")
+    model.addPhysicalGroup(2, [bed], name="bed")
+    model.addPhysicalGroup(1, [surface], name="free_surface")
+    model.addPhysicalGroup(1, wall, name="wall")
+    model.addPhysicalGroup(1, interface, name="layer_bottom")
 
     fields = model.mesh.field
     distance = fields.add("Distance")
@@ -121,10 +85,11 @@ def build_tumbler_mesh(
     h_bed: float = 0.02,
     h_layer: float = 0.005,
     comm: MPI.Comm = MPI.COMM_WORLD,
-) -> TumblerMesh:
+) -> Domain:
     """Mesh the unit lower half disk with the flowing layer as a tagged, conforming region.
 
-    The gmsh model is built on rank 0 only and distributed by ``model_to_mesh`` on all ranks.
+    The gmsh model is built on rank 0 only (:func:`~femseg.domain.gmsh_domain`: a gmsh failure
+    is raised on every rank).
 
     Args:
         eps: layer thickness ratio ``delta0/R`` in ``(0, 1)``.
@@ -133,37 +98,19 @@ def build_tumbler_mesh(
         comm: communicator the mesh is distributed over.
 
     Returns:
-        The mesh with cell tags ``layer``/``bed`` and facet tags ``free_surface``/``wall``/
-        ``layer_bottom``.
+        The domain: regions ``layer`` and ``bed``, boundaries ``free_surface`` (``z~ = 0``) and
+        ``wall`` (the arc), interface ``layer_bottom`` (``z~ = -eps sqrt(1 - x~^2)``, interior
+        facets); ``attrs = {"eps": eps, "h_layer": h_layer, "h_bed": h_bed}``.
+
+    Raises:
+        FemsegError: naming ``eps``, ``h_layer`` or ``h_bed`` if out of range (before gmsh is
+            touched), or ``mesh`` if gmsh fails.
     """
     eps = require_range("eps", eps, 0.0, 1.0, lo_open=True, hi_open=True)
     h_layer = require_range("h_layer", h_layer, 0.0, eps, lo_open=True)
     h_bed = require_range("h_bed", h_bed, h_layer, 0.5)
-
-    started_gmsh = False
-    saved: dict[str, float] = {}
-    try:
-        if comm.rank == 0:
-            started_gmsh = not gmsh.isInitialized()
-            if started_gmsh:
-                gmsh.initialize(interruptible=False)
-            for name, value in _GMSH_OPTIONS.items():  # restored below for a caller's session
-                saved[name] = gmsh.option.getNumber(name)
-                gmsh.option.setNumber(name, value)
-            gmsh.model.add("tumbler")
-            _build_geometry(eps, h_bed, h_layer)
-        data = gmshio.model_to_mesh(gmsh.model, comm, 0, gdim=2)
-    finally:
-        if comm.rank == 0:
-            gmsh.model.remove()
-            for name, value in saved.items():
-                gmsh.option.setNumber(name, value)
-            if started_gmsh:
-                gmsh.finalize()
-    data.mesh.topology.create_connectivity(1, 2)  # facet -> cell, for boundary facet lookups
-    return TumblerMesh(
-        mesh=data.mesh, cell_tags=data.cell_tags, facet_tags=data.facet_tags, eps=eps
-    )
+    return gmsh_domain(lambda: _build(eps, h_bed, h_layer), comm=comm, model_name="tumbler",
+                       attrs={"eps": eps, "h_layer": h_layer, "h_bed": h_bed})
 
 
 def min_angle(mesh: dmesh.Mesh) -> float:

@@ -2,6 +2,7 @@
 
 import dolfinx_solver  # noqa: F401  (must precede dolfinx / petsc4py)
 
+import json
 import math
 import os
 import subprocess
@@ -41,7 +42,7 @@ def _norm(domain, expr, q=6):
 def _boundary_norm(domain, expr, name):
     ds = ufl.Measure("ds", domain=domain.mesh, subdomain_data=domain.facet_tags,
                      metadata={"quadrature_degree": 4})
-    value = fem.assemble_scalar(fem.form(expr**2 * ds(domain.markers[name])))
+    value = fem.assemble_scalar(fem.form(expr**2 * ds(domain.boundaries[name])))
     return math.sqrt(domain.mesh.comm.allreduce(value, op=MPI.SUM))
 
 
@@ -256,7 +257,9 @@ def test_demo_runs_and_rejects_unknown_keys(tmp_path):
                          capture_output=True, text=True, timeout=300)
     assert run.returncode == 0, run.stderr
     assert (tmp_path / "fig_G2_profiles.png").stat().st_size > 0
-    assert (tmp_path / "hopper_velocity.bp").exists()
+    assert (tmp_path / "particle_paths.png").stat().st_size > 0
+    assert (tmp_path / "fields" / "velocity.bp").exists()
+    assert json.loads((tmp_path / "summary.json").read_text())["status"] == "complete"
     bad = tmp_path / "bad.toml"
     bad.write_text(demo.with_suffix(".toml").read_text().replace("q_d =", "qd ="))
     run = subprocess.run([sys.executable, str(demo), "--scene", str(bad), "--out", str(tmp_path)],

@@ -27,7 +27,7 @@ def _integral(domain, expr, measure):
 
 def _tag_length(domain, name):
     ds = ufl.Measure("ds", domain=domain.mesh, subdomain_data=domain.facet_tags)
-    return _integral(domain, fem.Constant(domain.mesh, 1.0), ds(domain.markers[name]))
+    return _integral(domain, fem.Constant(domain.mesh, 1.0), ds(domain.boundaries[name]))
 
 
 def _row_heights(domain):
@@ -100,16 +100,17 @@ def test_hopper_area_and_tag_lengths(half, cell):
     assert _tag_length(domain, "vertical_wall") == pytest.approx(walls * g.H_v, rel=1e-12)
     if half:
         assert _tag_length(domain, "symmetry") == pytest.approx(g.H, rel=1e-12)
-        assert "centre_line" not in domain.markers
+        assert "centre_line" not in {**domain.boundaries, **domain.interfaces}
     else:
-        assert "symmetry" not in domain.markers
+        assert "symmetry" not in domain.boundaries
+        assert "centre_line" in domain.interfaces
         facets = domain.facets("centre_line")
         x = domain.mesh.geometry.x
         nodes = entities_to_geometry(domain.mesh, 1, facets)
         assert np.allclose(x[nodes.ravel(), 0], 0.5 * g.W, atol=1e-12)
         count = domain.mesh.comm.allreduce(len(facets) > 0, op=MPI.LOR)
         assert count
-    assert set(domain.cell_markers) == {"converging", "vertical"}
+    assert set(domain.regions) == {"converging", "vertical"}
 
 
 def test_nodes_lie_on_horizontal_rows_and_grading():
@@ -140,4 +141,4 @@ def test_bin_slot_edges_are_nodes(half):
     x = domain.mesh.geometry.x
     on_edge = np.any((np.abs(x[:, 0] - g.x_outlet[0]) < 1e-12) & (np.abs(x[:, 1]) < 1e-12))
     assert domain.mesh.comm.allreduce(on_edge, op=MPI.LOR)
-    assert "inclined_wall" not in domain.markers
+    assert "inclined_wall" not in domain.boundaries

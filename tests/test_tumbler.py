@@ -244,21 +244,25 @@ def test_scene_resume_matches_uninterrupted_run(mpi_tmp_path, monkeypatch):
                     OutputDir(killed.path, comm), comm=comm, quiet=True, resume=True)
 
 
-def test_steady_state_is_detected(mpi_tmp_path):
+@pytest.mark.parametrize("measure", ["mean", "snapshot"])
+def test_steady_state_is_detected(mpi_tmp_path, measure):
+    """A diffusive bidisperse case (D = 10 mm^2/s: c stays in [0.14, 0.86] on the coarse mesh)
+    becomes steady within 6 rotations by either measure; the run stops there."""
     comm = MPI.COMM_WORLD
     out = OutputDir.create(mpi_tmp_path / "steady", comm=comm)
     config = _scene_config(rotations=[0.0, 1.0], until_steady=True, max_rotations=6,
-                           steady_tol=0.05, checkpoint_every=1000)
+                           steady_tol=0.05, checkpoint_every=1000, steady_measure=measure)
     config["numerics"]["dt"] = 0.2
+    config["diffusion"] = {"D": 10.0}
     summary = tumbler.run(config, out, comm=comm, quiet=True)
-    changes = [c["relative_change"] for c in summary["steady"]["changes"]]
+    key = {"mean": "change", "snapshot": "snapshot"}[measure]
+    changes = [c[key] for c in summary["steady"]["rotations"]]
     assert summary["steady"]["detected"]
     assert changes[-1] < 0.05 <= changes[0]
     assert summary["time"]["rotations"] == pytest.approx(summary["steady"]["rotation"])
     if comm.rank == 0:
         on_disk = json.loads((out.path / "summary.json").read_text())
         assert on_disk["status"] == "complete"
-
 
 
 def test_adaptive_step_grows_with_step_independent_tau(mpi_tmp_path):

@@ -43,7 +43,7 @@ def _chords(tumbler, name: str) -> np.ndarray:
     """End points (n, 2, 2) of the owned facets tagged ``name``."""
     domain = tumbler.mesh
     owned = domain.topology.index_map(1).size_local
-    facets = tumbler.facet_tags.find(tumbler.facet_markers[name])
+    facets = tumbler.facets(name)
     nodes = entities_to_geometry(domain, 1, facets[facets < owned])
     return domain.geometry.x[nodes][:, :, :2]
 
@@ -71,8 +71,8 @@ def test_areas(tumbler):
     dx = ufl.Measure("dx", domain=domain, subdomain_data=tumbler.cell_tags)
     one = fem.Constant(domain, 1.0)
     total = _assemble(one * dx, comm)
-    layer = _assemble(one * dx(tumbler.cell_markers["layer"]), comm)
-    bed = _assemble(one * dx(tumbler.cell_markers["bed"]), comm)
+    layer = _assemble(one * dx(tumbler.regions["layer"]), comm)
+    bed = _assemble(one * dx(tumbler.regions["bed"]), comm)
     assert layer + bed == pytest.approx(total, rel=1e-13)
 
     wall = _chords(tumbler, "wall")
@@ -96,7 +96,7 @@ def test_facet_lengths(tumbler):
     ds = ufl.Measure("ds", domain=domain, subdomain_data=tumbler.facet_tags)
     dS = ufl.Measure("dS", domain=domain, subdomain_data=tumbler.facet_tags)
     one = fem.Constant(domain, 1.0)
-    marks = tumbler.facet_markers
+    marks = {**tumbler.boundaries, **tumbler.interfaces}
     assert _assemble(one * ds(marks["free_surface"]), comm) == pytest.approx(2.0, abs=1e-12)
 
     wall = _assemble(one * ds(marks["wall"]), comm)
@@ -144,7 +144,7 @@ def test_velocity_flux_through_mesh_boundaries(tumbler):
     """On the polygonal mesh: no flux through the wall chords or the free surface, entry through
     the upstream layer bottom equals deposition downstream, = (1 - eps^2)/2 from either side."""
     domain, comm = tumbler.mesh, tumbler.mesh.comm
-    marks = tumbler.facet_markers
+    marks = {**tumbler.boundaries, **tumbler.interfaces}
     kinematics = TumblerKinematics(eps=EPS)
     X = ufl.SpatialCoordinate(domain)
     metadata = {"quadrature_degree": 6}
@@ -170,7 +170,7 @@ def test_velocity_flux_through_mesh_boundaries(tumbler):
     # int_layer u~ dA = int (1-eps^2)(1-x^2)/2 dx = 2(1-eps^2)/3; u~ = 0 on the layer bottom, so
     # the chords' missing segments cost only O(h^3)
     dx = ufl.Measure("dx", domain=domain, subdomain_data=tumbler.cell_tags, metadata=metadata)
-    layer_flux = _assemble(layer_velocity[0] * dx(tumbler.cell_markers["layer"]), comm)
+    layer_flux = _assemble(layer_velocity[0] * dx(tumbler.regions["layer"]), comm)
     assert layer_flux == pytest.approx(2.0 * (1.0 - EPS**2) / 3.0, rel=1e-5)
     for velocity, tol in ((bed_velocity, 1e-12), (layer_velocity, 1e-4)):
         entry = _assemble(upstream * ufl.dot(velocity("+"), up) * dS(marks["layer_bottom"]), comm)
@@ -193,13 +193,31 @@ def test_velocity_interpolates_into_dg_by_region(tumbler):
     velocity.interpolate(fem.Expression(kinematics.ufl_bed_velocity(X), points), cells0=bed)
     metadata = {"quadrature_degree": 2}
     dx = ufl.Measure("dx", domain=domain, subdomain_data=tumbler.cell_tags, metadata=metadata)
-    marks = tumbler.cell_markers
+    marks = tumbler.regions
     error = velocity - kinematics.ufl_bed_velocity(X)
     assert _assemble(ufl.inner(error, error) * dx(marks["bed"]), comm) < 1e-26
     layer_flux = _assemble(velocity[0] * dx(marks["layer"]), comm)
     assert layer_flux == pytest.approx(2.0 * (1.0 - EPS**2) / 3.0, rel=5e-4)
-    with pytest.raises(FemsegError):
+    with pytest.raises(FemsegError, match="layer, bed"):
         tumbler.cells("flowing")
+
+
+def test_domain_names_its_parts(tumbler):
+    """One Domain type: regions, boundaries, the layer bottom as an interface, build options."""
+    assert set(tumbler.regions) == {"layer", "bed"}
+    assert set(tumbler.boundaries) == {"free_surface", "wall"}
+    assert set(tumbler.interfaces) == {"layer_bottom"}
+    assert tumbler.attrs == {"eps": EPS, "h_layer": H_LAYER, "h_bed": H_BED}
+    comm = tumbler.mesh.comm
+    # interior facets: each owned layer-bottom facet has a layer cell on one side and a bed cell
+    # on the other (ghost mode shared_facet: both cells are present on the owning rank)
+    f2c = tumbler.mesh.topology.connectivity(1, 2)
+    owned = tumbler.mesh.topology.index_map(1).size_local
+    layer = set(tumbler.cells("layer").tolist())
+    facets = tumbler.facets("layer_bottom")
+    sides = [sorted(c in layer for c in f2c.links(f)) for f in facets[facets < owned]]
+    assert all(s == [False, True] for s in sides)
+    assert comm.allreduce(len(sides), op=MPI.SUM) > 0
 
 
 def test_build_rejects_bad_sizes():

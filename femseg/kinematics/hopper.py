@@ -30,7 +30,10 @@ Derived fields are the velocity ``(u, w)``, its magnitude, and the shear-rate ma
 ``gamma_dot = sqrt((du/dx - dw/dz)^2 + (du/dz + dw/dx)^2) = sqrt(2 E:E)`` used in the diffusion
 coefficient ``D = C_D gamma_dot d_bar^2`` (5.5). Particle paths, residence times, section fluxes
 and MPI-safe point evaluation (for reuse on another, moving mesh) are methods of
-:class:`BulkVelocity`. SI units throughout (m, s; ``q_d`` in m^2/s per unit depth).
+:class:`BulkVelocity`; :class:`BulkKinematics` offers the fields through the
+:class:`~femseg.kinematics.base.Kinematics` protocol on any domain. SI units throughout (m, s;
+``q_d`` in m^2/s per unit depth): this module stays in SI internally, and a scene converts its
+inputs (bare lengths in mm, SPEC units) at its boundary (:mod:`femseg.scenes.hopper_kinematics`).
 """
 
 from __future__ import annotations
@@ -50,10 +53,18 @@ from dolfinx.fem import petsc as fem_petsc
 from mpi4py import MPI
 from scipy.integrate import solve_ivp
 
-from femseg.errors import FemsegError, require_int, require_positive, require_range
-from femseg.meshes.hopper import HopperGeometry, HopperMesh
+from femseg.domain import Domain
+from femseg.errors import (
+    FemsegError,
+    require_choice,
+    require_int,
+    require_positive,
+    require_range,
+)
+from femseg.meshes.hopper import HopperGeometry, is_half
 
 __all__ = [
+    "BulkKinematics",
     "BulkVelocity",
     "ParticlePath",
     "bin_fourier_solution",
@@ -213,6 +224,18 @@ def _cell_height(mesh) -> fem.Function:
     return h
 
 
+def _interpolate_nonmatching(target: fem.Function, source: fem.Function) -> None:
+    """``target`` (on any mesh) from ``source``; target nodes outside the source mesh get zero."""
+    msh = target.function_space.mesh
+    imap = msh.topology.index_map(msh.topology.dim)
+    cells = np.arange(imap.size_local + imap.num_ghosts, dtype=np.int32)
+    data = fem.create_interpolation_data(target.function_space, source.function_space, cells,
+                                         padding=1e-10)
+    target.x.array[:] = 0.0
+    target.interpolate_nonmatching(source, cells, data)
+    target.x.scatter_forward()
+
+
 def _solve(a, L, u: fem.Function, bcs, options: dict, name: str) -> None:
     problem = fem_petsc.LinearProblem(a, L, u=u, bcs=bcs, petsc_options=options,
                                       petsc_options_prefix=f"femseg_{name}_{next(_prefix)}_")
@@ -223,14 +246,20 @@ def _solve(a, L, u: fem.Function, bcs, options: dict, name: str) -> None:
                           "a converging KSP, e.g. ksp_type=preonly, pc_type=lu")
 
 
-def section_width(domain: HopperMesh, z, xp: ModuleType = np):
+def _facets(domain: Domain, *names: str) -> np.ndarray:
+    """Local facets of those named boundaries the domain has (a bin has a floor, a hopper not)."""
+    parts = [domain.facets(n) for n in names if n in domain.boundaries]
+    return np.concatenate(parts) if parts else np.empty(0, dtype=np.int32)
+
+
+def section_width(domain: Domain, z, xp: ModuleType = np):
     """Meshed width ``L(z)`` of the horizontal section at height ``z`` (NumPy or UFL ``xp``).
 
     ``L = W - 2 x_wall(z)`` for a full mesh and half of it for a half mesh, with
     ``x_wall = max(0, (W - W_o)/2 - z/tan(beta))`` in a hopper and 0 in a bin.
     """
     g = domain.geometry
-    scale = 0.5 if domain.half else 1.0
+    scale = 0.5 if is_half(domain) else 1.0
     if not isinstance(g, HopperGeometry):
         return scale * g.W + 0.0 * z
     x_wall = g.x_outlet[0] - z / math.tan(g.beta)
@@ -239,7 +268,7 @@ def section_width(domain: HopperMesh, z, xp: ModuleType = np):
 
 
 def solve_kinematic_model(
-    domain: HopperMesh,
+    domain: Domain,
     *,
     b: float,
     bottom: Callable[[np.ndarray], np.ndarray],
@@ -282,14 +311,14 @@ def solve_kinematic_model(
                      metadata={"quadrature_degree": q})
     n = ufl.FacetNormal(msh)
     a = (w.dx(1) * v + b_c * w.dx(0) * v.dx(0)) * dx
-    if "inclined_wall" in domain.markers:
-        a -= w * n[1] * v * ds(domain.markers["inclined_wall"])
+    if "inclined_wall" in domain.boundaries:
+        a -= w * n[1] * v * ds(domain.boundaries["inclined_wall"])
     if supg > 0.0:
         tau = 0.5 * float(supg) * _cell_height(msh)
         residual = w.dx(1) - b_c * w.dx(0).dx(0)
         a += tau * residual * v.dx(1) * dx
     L = ufl.ZeroBaseForm((v,))
-    facets = np.concatenate([domain.facets("outlet"), domain.facets("floor")])
+    facets = _facets(domain, "outlet", "floor")
     dofs = fem.locate_dofs_topological(V, msh.topology.dim - 1, facets)
     g = fem.Function(V)
     g.interpolate(lambda x: bottom(x) * section_width(domain, x[1]))
@@ -299,7 +328,7 @@ def solve_kinematic_model(
     return mh
 
 
-def _uniform_outlet(domain: HopperMesh, q_d: float) -> Callable[[np.ndarray], np.ndarray]:
+def _uniform_outlet(domain: Domain, q_d: float) -> Callable[[np.ndarray], np.ndarray]:
     """``w = -q_d/W_o`` on the outlet and 0 on a flat floor (P1-exact outlet flux).
 
     A slot-edge node between a floor element of width ``h_f`` and a slot element of width ``h_s``
@@ -309,7 +338,7 @@ def _uniform_outlet(domain: HopperMesh, q_d: float) -> Callable[[np.ndarray], np
     g = domain.geometry
     x1, x2 = g.x_outlet
     w_o = -q_d / g.W_o
-    if "floor" not in domain.markers:
+    if "floor" not in domain.boundaries:
         return lambda x: np.full(x.shape[1], w_o)
     tol = 1e-9 * g.W
     xb = domain.mesh.geometry.x
@@ -328,7 +357,7 @@ def _uniform_outlet(domain: HopperMesh, q_d: float) -> Callable[[np.ndarray], np
 
 
 def solve_bulk_velocity(
-    domain: HopperMesh,
+    domain: Domain,
     *,
     q_d: float,
     b: float,
@@ -375,7 +404,7 @@ class BulkVelocity:
         shear_rate: ``gamma_dot = sqrt((u_x - w_z)^2 + (u_z + w_x)^2)`` for eq. (5.5).
     """
 
-    def __init__(self, domain: HopperMesh, m: fem.Function, *, q_d: float, b: float) -> None:
+    def __init__(self, domain: Domain, m: fem.Function, *, q_d: float, b: float) -> None:
         self.domain, self.m, self.q_d, self.b = domain, m, float(q_d), float(b)
         msh = domain.mesh
         V = m.function_space
@@ -413,14 +442,13 @@ class BulkVelocity:
         V, g = self.w.function_space, self.domain.geometry
         fdim = self.domain.mesh.topology.dim - 1
         bcs = []
-        if "inclined_wall" in self.domain.markers:
+        if "inclined_wall" in self.domain.boundaries:
             u_wall = fem.Function(V)
             side = np.sign(V.tabulate_dof_coordinates()[:, 0] - 0.5 * g.W)
             u_wall.x.array[:] = side * self.w.x.array / math.tan(g.beta)
             dofs = fem.locate_dofs_topological(V, fdim, self.domain.facets("inclined_wall"))
             bcs.append(fem.dirichletbc(u_wall, dofs))
-        facets = np.concatenate([self.domain.facets("vertical_wall"),
-                                 self.domain.facets("symmetry")])
+        facets = _facets(self.domain, "vertical_wall", "symmetry")
         dofs = fem.locate_dofs_topological(V, fdim, facets)
         bcs.append(fem.dirichletbc(0.0, dofs, V))
         return bcs
@@ -428,7 +456,7 @@ class BulkVelocity:
     @property
     def meshed_flux(self) -> float:
         """Exact section flux of the meshed domain: ``-q_d`` (full) or ``-q_d/2`` (half)."""
-        return -self.q_d * (0.5 if self.domain.half else 1.0)
+        return -self.q_d * (0.5 if is_half(self.domain) else 1.0)
 
     def ufl_velocity(self) -> ufl.core.expr.Expr:
         """``(-b dw/dx, w)`` of the discrete ``w = m/L`` (exact, discontinuous derivative)."""
@@ -454,17 +482,10 @@ class BulkVelocity:
 
         Uses ``Function.interpolate_nonmatching``; target nodes outside this hopper get zero.
         """
-        V_to = target.function_space
-        if V_to.value_shape != (2,):
-            raise FemsegError("target", f"value shape {V_to.value_shape}", "a 2-vector Function")
-        msh = V_to.mesh
-        imap = msh.topology.index_map(msh.topology.dim)
-        cells = np.arange(imap.size_local + imap.num_ghosts, dtype=np.int32)
-        data = fem.create_interpolation_data(V_to, self.velocity.function_space, cells,
-                                             padding=1e-10)
-        target.x.array[:] = 0.0
-        target.interpolate_nonmatching(self.velocity, cells, data)
-        target.x.scatter_forward()
+        if target.function_space.value_shape != (2,):
+            raise FemsegError("target", f"value shape {target.function_space.value_shape}",
+                              "a 2-vector Function")
+        _interpolate_nonmatching(target, self.velocity)
 
     def section_flux(self, z: float) -> float:
         """``int w dx = int m dx / L(z)`` across the section at height ``z`` (m^2/s); collective.
@@ -506,9 +527,10 @@ class BulkVelocity:
     def plug_flow_deviation(self, z: float, *, n_points: int = 201) -> float:
         """``max_x |w(x, z)/w_mean - 1|`` across the section, ``w_mean`` = section flux / width."""
         x_left = float(self.domain.geometry.left_wall(z))
-        x = np.linspace(x_left, self.domain.x_max, n_points)
+        x_max = self.domain.attrs["x_max"]
+        x = np.linspace(x_left, x_max, n_points)
         w = self.evaluate(np.column_stack([x, np.full_like(x, z)]))[:, 1]
-        w_mean = self.section_flux(z) / (self.domain.x_max - x_left)
+        w_mean = self.section_flux(z) / (x_max - x_left)
         return float(np.max(np.abs(w / w_mean - 1.0)))
 
     def particle_path(self, x0: float, z0: float, *, rtol: float = 1e-7) -> ParticlePath:
@@ -523,7 +545,7 @@ class BulkVelocity:
         """
         g = self.domain.geometry
         require_range("z0", z0, 0.0, g.H, units="m")
-        require_range("x0", x0, float(g.left_wall(z0)), self.domain.x_max, units="m")
+        require_range("x0", x0, float(g.left_wall(z0)), self.domain.attrs["x_max"], units="m")
 
         def rhs(z: float, y: np.ndarray) -> np.ndarray:
             u, w = self.evaluate(np.array([[y[0], z]]))[0]
@@ -543,3 +565,71 @@ class BulkVelocity:
     def residence_time(self, x0: float, z0: float) -> float:
         """Time (s) for the particle at ``(x0, z0)`` to reach the outlet; collective."""
         return self.particle_path(x0, z0).residence_time
+
+
+class BulkKinematics:
+    """The hopper bulk model as a :class:`~femseg.kinematics.base.Kinematics` provider (SI units).
+
+    Velocity ``(u, w)`` of eq. (5.4), shear rate ``gamma_dot`` and ``D = C_D gamma_dot d_bar^2``
+    (eq. 5.5), in m/s, 1/s and m^2/s: the hopper kinematics stay in SI internally, a scene
+    converts at its boundary. The shear rate is :attr:`BulkVelocity.shear_rate` clipped at 0
+    (its L2 projection undershoots slightly near the outlet corners), so D >= 0. The bulk does
+    not segregate (layer indicator 0 unless given; percolation would act along ``(0, 1)``). The
+    model is steady (eq. 5.4 does not depend on ``t``). On the domain the bulk velocity was computed on, the attributes are the
+    :class:`BulkVelocity`'s own Functions; :meth:`update` with any other domain (the moving bulk
+    region of a discharge, a remeshed domain) interpolates them onto that domain's *current*
+    geometry (Lagrange degree ``degree``; nodes outside the hopper get zero), rebuilding the
+    Functions when the domain object changes.
+
+    Args:
+        bulk: the computed bulk velocity (:func:`solve_bulk_velocity`).
+        d_bar: mean particle diameter (m) of eq. (5.5).
+        C_D: constant of eq. (5.5) (the seed: 0.1).
+        diffusion: ``"isotropic"`` (default) or ``"normal"``.
+        layer_indicator: chi of the bulk (0: no segregation).
+        degree: Lagrange degree of the Functions on another domain.
+
+    Attributes:
+        bulk: the :class:`BulkVelocity`.
+        velocity: vector Function ``(u, w)`` on the current domain.
+        shear_rate, diffusivity: scalar Functions on the current domain.
+        normal: ``(0, 1)``; layer_indicator, diffusion: as given.
+    """
+
+    def __init__(self, bulk: BulkVelocity, *, d_bar: float, C_D: float = 0.1,
+                 diffusion: str = "isotropic", layer_indicator: float = 0.0,
+                 degree: int = 1) -> None:
+        self.bulk = bulk
+        self.d_bar = require_positive("d_bar", d_bar, units="m")
+        self.C_D = require_positive("C_D", C_D)
+        self.diffusion = require_choice("diffusion", diffusion, ("isotropic", "normal"))
+        self.layer_indicator = require_range("layer_indicator", layer_indicator, 0.0, 1.0)
+        self.degree = require_int("degree", degree, 1, 2)
+        self.normal = ufl.as_vector((0.0, 1.0))
+        V = bulk.shear_rate.function_space
+        self._source_gamma = fem.Function(V, name="shear_rate")
+        self._source_gamma.x.array[:] = np.maximum(bulk.shear_rate.x.array, 0.0)
+        self._source_D = fem.Function(V, name="D")
+        self._source_D.x.array[:] = self.C_D * self.d_bar**2 * self._source_gamma.x.array
+        self.domain: Domain | None = None
+        self.update(0.0, bulk.domain)
+
+    def update(self, t: float, domain: Domain) -> None:
+        """Fields on ``domain``'s current geometry (steady model: ``t`` is not used)."""
+        if domain is self.bulk.domain:
+            if self.domain is not domain:
+                self.domain = domain
+                self.velocity = self.bulk.velocity
+                self.shear_rate = self._source_gamma
+                self.diffusivity = self._source_D
+            return
+        if domain is not self.domain:
+            self.domain = domain
+            V = fem.functionspace(domain.mesh, ("Lagrange", self.degree))
+            V2 = fem.functionspace(domain.mesh, ("Lagrange", self.degree, (2,)))
+            self.velocity = fem.Function(V2, name="velocity")
+            self.shear_rate = fem.Function(V, name="shear_rate")
+            self.diffusivity = fem.Function(V, name="D")
+        _interpolate_nonmatching(self.velocity, self.bulk.velocity)
+        _interpolate_nonmatching(self.shear_rate, self._source_gamma)
+        _interpolate_nonmatching(self.diffusivity, self._source_D)

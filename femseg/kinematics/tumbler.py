@@ -29,18 +29,40 @@ DG space, use the branch expressions (:meth:`ufl_layer_velocity`, :meth:`ufl_bed
 layer and bed cells of a mesh whose cell edges follow the layer bottom (``meshes/tumbler.py``),
 e.g. ``f.interpolate(expr_layer, cells0=layer_cells)``; on interface nodes the conditional is
 decided by round-off.
+
+What the species forms use is :class:`TumblerFlow`, the provider of the
+:class:`~femseg.kinematics.base.Kinematics` protocol on a tumbler domain. The analytic (F.5)
+interpolated into a DG space is not divergence-free, and with the conservative species form
+sum_i c_i then drifts by O(1) within a fraction of a rotation (measured: 1.5 after t~ = 0.2 on
+h = 0.05). The provider therefore writes the velocity as the curl of a stream function
+(:class:`~femseg.kinematics.base.StreamFunctionFlow`),
+
+    u~ = (d psi/dz~, -d psi/dx~),   psi = A (z~^2/2 + delta~ z~) in the layer,
+                                    psi = (x~^2 + z~^2 - 1)/2 in the bed,    A = (1-eps^2)/eps^2,
+
+which reproduces (F.5) and (F.1-F.2) exactly; psi is continuous across the layer bottom (its
+kink is the tangential velocity jump) and zero on the free surface and the wall. psi is
+interpolated into P2 per region on the conforming mesh and set to 0 on all boundary dofs, so the
+discrete velocity is piecewise linear, divergence-free in every cell, has a continuous normal
+component across every edge and u.n = 0 on the discrete boundary: constants are transported
+exactly and the closed-domain budget int c_i dx is conserved to round-off.
 """
 
 from __future__ import annotations
+
+import dolfinx_solver  # noqa: F401  (must precede dolfinx)
 
 from dataclasses import dataclass
 
 import numpy as np
 import ufl
+from dolfinx import fem
 
-from femseg.errors import require_positive, require_range
+from femseg.domain import Domain
+from femseg.errors import FemsegError, require_choice, require_positive, require_range
+from femseg.kinematics.base import StreamFunctionFlow
 
-__all__ = ["TUMBLER_EPS_DEFAULT", "TumblerKinematics", "froude_number"]
+__all__ = ["TUMBLER_EPS_DEFAULT", "TumblerFlow", "TumblerKinematics", "froude_number"]
 
 TUMBLER_EPS_DEFAULT = 0.15
 """Default ``eps = delta0/R``: the seed does not print ``delta0`` for fig. 3.6 (it is measured
@@ -174,3 +196,89 @@ class TumblerKinematics:
     def ufl_shear_rate(self, X: ufl.core.expr.Expr) -> ufl.core.expr.Expr:
         """UFL shear rate: ``(1-eps^2)/eps^2`` in the layer, 0 in the bed."""
         return ufl.conditional(self._ufl_in_layer(X), self.layer_shear, 0.0)
+
+
+class TumblerFlow:
+    """Tumbler kinematics on a tumbler domain: the :class:`~femseg.kinematics.base.Kinematics`
+    provider of sec. 3.4 (dimensionless, eq. 3.10: lengths in R, time in 1/omega).
+
+    The velocity is the curl of the P2 stream function of the module docstring (eqs. F.1-F.5,
+    discretely divergence-free); the shear rate is the layer value ``(1-eps^2)/eps^2`` (eq. F.1),
+    acting where the layer indicator is 1; percolation is along the free-surface normal
+    ``(0, 1)``; the diffusivity is ``D~ = D/(omega R^2)`` in the layer and 0 in the bed (eq. 3.11).
+    The flow is steady: :meth:`update` only re-evaluates psi on the domain's current geometry, or
+    rebuilds every Function on a new domain.
+
+    Args:
+        domain: a tumbler domain (:func:`femseg.meshes.tumbler.build_tumbler_mesh`: regions
+            ``layer``/``bed``, boundaries ``free_surface``/``wall``), built with ``eps`` of
+            ``kinematics``.
+        kinematics: the analytic field of eqs. (F.1)-(F.5).
+        diffusivity: ``D~`` in the layer, >= 0.
+        diffusion: ``"normal"`` (K = D~ n n^T, eq. 3.11) or ``"isotropic"``.
+
+    Attributes:
+        kinematics: the analytic field.
+        flow: the :class:`~femseg.kinematics.base.StreamFunctionFlow` holding psi.
+        psi: the P2 stream function.
+        velocity: ``(d psi/dz~, -d psi/dx~)`` (UFL).
+        shear_rate: Constant ``(1-eps^2)/eps^2``.
+        normal: ``(0, 1)`` (UFL).
+        layer_indicator: DG0 indicator chi of the layer region.
+        diffusivity: DG0 ``D~ chi``.
+        diffusion: ``"normal"`` or ``"isotropic"``.
+
+    Raises:
+        FemsegError: ``eps`` if the domain was built for another layer thickness, ``diffusion`` or
+            ``diffusivity`` for invalid values.
+    """
+
+    def __init__(self, domain: Domain, *, kinematics: TumblerKinematics, diffusivity: float,
+                 diffusion: str = "normal") -> None:
+        self.kinematics = kinematics
+        self.diffusion = require_choice("diffusion", diffusion, ("normal", "isotropic"))
+        self._diffusivity = require_range("diffusivity", diffusivity, 0.0, None)
+        self.normal = ufl.as_vector((0.0, 1.0))
+        self.domain: Domain | None = None
+        self.update(0.0, domain)
+
+    def _build(self, domain: Domain) -> None:
+        built_for = domain.attrs.get("eps")
+        if built_for is None or abs(built_for - self.kinematics.eps) > 1e-12:
+            raise FemsegError("eps", f"the domain was built for eps = {built_for}, the "
+                              f"kinematics have eps = {self.kinematics.eps:g}",
+                              "a tumbler domain with the same eps")
+        self.domain = domain
+        self.flow = StreamFunctionFlow(domain)
+        self.psi = self.flow.psi
+        self.velocity = self.flow.velocity
+        self.shear_rate = fem.Constant(domain.mesh, self.kinematics.layer_shear)
+        self.layer_indicator = domain.indicator("layer")
+        self.diffusivity = fem.Function(self.layer_indicator.function_space, name="D")
+        self.diffusivity.x.array[:] = self._diffusivity * self.layer_indicator.x.array
+        V = self.flow.space
+        self._dofs = {region: np.unique(V.dofmap.list[domain.cells(region)])
+                      for region in ("bed", "layer")}
+        self._boundary = self.flow.boundary_dofs("free_surface", "wall")
+
+    def update(self, t: float, domain: Domain) -> None:
+        """Set psi on ``domain``'s current geometry (the flow does not depend on ``t``).
+
+        Bed dofs take the bed branch, then every dof of a layer cell the layer branch (the
+        branches agree on the layer bottom), and the boundary dofs 0.
+        """
+        if domain is not self.domain:
+            self._build(domain)
+        eps, A = self.kinematics.eps, self.kinematics.layer_shear
+
+        def bed(xz: np.ndarray) -> np.ndarray:
+            return 0.5 * (xz[:, 0] ** 2 + xz[:, 1] ** 2 - 1.0)
+
+        def layer(xz: np.ndarray) -> np.ndarray:
+            root = np.sqrt(np.clip(1.0 - xz[:, 0] ** 2, 0.0, None))
+            return A * (0.5 * xz[:, 1] ** 2 + eps * root * xz[:, 1])
+
+        self.flow.set(bed, dofs=self._dofs["bed"])
+        self.flow.set(layer, dofs=self._dofs["layer"])
+        self.flow.set(np.zeros(self._boundary.size), dofs=self._boundary)
+        self.psi.x.scatter_forward()

@@ -33,19 +33,9 @@ settings (h = 0.01, dt = 0.001): RMS error of <a~> 3.75e-4 vs 4.69e-4 against a 
 reference, in 80 s instead of 547 s on 2 ranks. One sweep leaves sum_i c_i = 1 to O(dt^2)
 (1e-4 after a rotation at the defaults); ``picard_sweeps = 0`` iterates to ``picard_tol``.
 
-Velocity from a stream function. The analytic (F.5) interpolated into a DG space is not
-divergence-free, and with the conservative form sum_i c_i then drifts by O(1) within a fraction
-of a rotation (measured: 1.5 after t~ = 0.2 on h = 0.05). femseg therefore uses
-
-    u~ = (d psi/dz~, -d psi/dx~),   psi = A (z~^2/2 + delta~ z~) in the layer,
-                                    psi = (x~^2 + z~^2 - 1)/2 in the bed,    A = (1-eps^2)/eps^2,
-
-which reproduces (F.5) and (F.1-F.2) exactly; psi is continuous across the layer bottom (its
-kink is the tangential velocity jump) and zero on the free surface and the wall. psi is
-interpolated into P2 per region on the conforming mesh and set to 0 on all boundary dofs, so
-the discrete velocity is piecewise linear, divergence-free in every cell, has a continuous
-normal component across every edge and u.n = 0 on the discrete boundary: constants are
-transported exactly and the closed-domain budget int c_i dx is conserved to round-off.
+Velocity: the discretely divergence-free stream-function field of
+:class:`femseg.kinematics.tumbler.TumblerFlow` (constants are transported exactly and every
+species' volume is conserved to round-off in the closed domain).
 
 Outputs (``out``): ``summary.json``; per requested rotation ``profiles/line_rot_<k>.csv`` (the
 mean property <a~> = sum_i c_i a~_i along the radial line 45 deg below the surface from the
@@ -75,18 +65,27 @@ from typing import Any
 import numpy as np
 import ufl
 from dolfinx import fem, geometry
-from dolfinx import mesh as dmesh
 from mpi4py import MPI
 
 from femseg import groups
 from femseg.config import OUTPUTS, Field, Params, Section, register_schema, to_jsonable, validate
 from femseg.errors import FemsegError, require_choice, require_range
 from femseg.forms.transport import TransportTerms
-from femseg.kinematics.tumbler import TUMBLER_EPS_DEFAULT, TumblerKinematics
-from femseg.meshes.tumbler import TumblerMesh, build_tumbler_mesh
+from femseg.kinematics.tumbler import TUMBLER_EPS_DEFAULT, TumblerFlow, TumblerKinematics
+from femseg.meshes.tumbler import build_tumbler_mesh
 from femseg.output import FieldWriter, OutputDir, Summary, new_figure
 from femseg.progress import Progress
 from femseg.scenes.mixture_input import build_mixture, mixture_section
+from femseg.scenes.tumbler_output import (
+    STEADY_MEASURES,
+    SteadyState,
+    gather_nodal,
+    map_figure,
+    profile_figure,
+    property_label,
+    rotation_text,
+    steady_figure,
+)
 from femseg.segregation import DensitySegregation, SizeSegregation
 from femseg.species import PicardOptions, SpeciesIntegrals, SpeciesSystem
 from femseg.timestepping import CheckpointPolicy, StepControl, TimeStepper
@@ -102,8 +101,7 @@ __all__ = [
     "rmsd",
     "rotation_smearing",
     "run",
-    "steady_change",
-    "stream_function",
+    "sum_tolerance",
 ]
 
 ASSEMBLY_MODES = ("precomputed", "split", "whole")
@@ -174,7 +172,10 @@ SCHEMA = Section(
               doc="keep rotating until the steady state is detected (or max_rotations)"),
         Field("max_rotations", float, default=10.0, lo=0.0, lo_open=True),
         Field("steady_tol", float, default=1e-2, lo=0.0, lo_open=True,
-              doc="relative change of <a~> per rotation"),
+              doc="steady when the steady_measure of a rotation is below this"),
+        Field("steady_measure", str, default="mean", choices=tuple(STEADY_MEASURES),
+              doc="mean: change of the rotation-averaged <a~>; snapshot: change of <a~> "
+                  "between whole rotations (see femseg.scenes.tumbler_output)"),
         Field("checkpoint_every", int, default=200, lo=1, doc="steps between checkpoints"),
         Field("line_points", int, default=201, lo=2, hi=100000),
     ),
@@ -274,15 +275,6 @@ def evaluate_at_points(
         return np.where(count > 0, total / np.maximum(count, 1.0), np.nan)
 
 
-def steady_change(a_new: fem.Function, a_old: fem.Function, a_initial: float) -> float:
-    """Relative change ||a_new - a_old||_L2 / ||a_new - a_initial||_L2 of <a~> over one rotation."""
-    comm = a_new.function_space.mesh.comm
-    diff = fem.assemble_scalar(fem.form((a_new - a_old) ** 2 * ufl.dx))
-    ref = fem.assemble_scalar(fem.form((a_new - a_initial) ** 2 * ufl.dx))
-    diff, ref = comm.allreduce(diff, op=MPI.SUM), comm.allreduce(ref, op=MPI.SUM)
-    return math.sqrt(diff / ref) if ref > 0.0 else math.inf
-
-
 # -- model ------------------------------------------------------------------------------------
 @dataclass(frozen=True, slots=True, kw_only=True)
 class TumblerModel:
@@ -296,6 +288,7 @@ class TumblerModel:
         diffusivity: D~ = D/(omega R^2) in the layer.
         direction: ``"normal"`` (d2/dz~2 only, eq. 3.11) or ``"isotropic"``.
         groups: dimensional inputs and derived groups for the summary.
+        quantity: ``"size"`` (a~ = d/d0) or ``"density"`` (rho~ = rho/rho0).
     """
 
     kinematics: TumblerKinematics
@@ -305,6 +298,7 @@ class TumblerModel:
     diffusivity: float
     direction: str = "normal"
     groups: dict[str, Any]
+    quantity: str = "size"
 
     @property
     def n(self) -> int:
@@ -355,26 +349,7 @@ def build_model(config: Mapping[str, Any]) -> TumblerModel:
     }
     return TumblerModel(kinematics=kin, a=mix.normalised_values(), fractions=mix.fractions,
                         segregation=S / R, diffusivity=D_tilde, direction=d.direction,
-                        groups=info)
-
-
-def stream_function(tmesh: TumblerMesh, kin: TumblerKinematics) -> fem.Function:
-    """P2 stream function psi of (F.1)-(F.5), zero on the boundary (see the module docstring)."""
-    msh = tmesh.mesh
-    P2 = fem.functionspace(msh, ("Lagrange", 2))
-    psi = fem.Function(P2, name="psi")
-    X = ufl.SpatialCoordinate(msh)
-    eps, A = kin.eps, kin.layer_shear
-    root = ufl.sqrt(ufl.max_value(1.0 - X[0] ** 2, 0.0))
-    points = P2.element.interpolation_points
-    layer = fem.Expression(A * (0.5 * X[1] ** 2 + eps * root * X[1]), points)
-    bed = fem.Expression(0.5 * (X[0] ** 2 + X[1] ** 2 - 1.0), points)
-    psi.interpolate(bed, cells0=tmesh.cells("bed"))
-    psi.interpolate(layer, cells0=tmesh.cells("layer"))
-    boundary = dmesh.exterior_facet_indices(msh.topology)
-    psi.x.array[fem.locate_dofs_topological(P2, 1, boundary)] = 0.0
-    psi.x.scatter_forward()
-    return psi
+                        groups=info, quantity=m.property)
 
 
 class TumblerProblem:
@@ -408,24 +383,20 @@ class TumblerProblem:
                               f"(0, eps = {kin.eps:g}]")
         h_bed = max(h_bed, h_layer)
         self.model = model
-        self.tmesh = build_tumbler_mesh(eps=kin.eps, h_bed=h_bed, h_layer=h_layer, comm=comm)
-        msh = self.tmesh.mesh
+        self.domain = build_tumbler_mesh(eps=kin.eps, h_bed=h_bed, h_layer=h_layer, comm=comm)
+        msh = self.domain.mesh
         self.mesh = msh
         self.comm = msh.comm
         self.h_bed = h_bed
         self.V = fem.functionspace(msh, ("Lagrange", 1))
-        Q = fem.functionspace(msh, ("DG", 0))
-        self.chi = fem.Function(Q, name="layer")
-        self.chi.x.array[self.tmesh.cells("layer")] = 1.0
-        self.psi = stream_function(self.tmesh, kin)
-        self.velocity = ufl.as_vector((self.psi.dx(1), -self.psi.dx(0)))
-        diffusivity = fem.Function(Q, name="D")
-        diffusivity.x.array[:] = model.diffusivity * self.chi.x.array
+        self.flow = TumblerFlow(self.domain, kinematics=kin, diffusivity=model.diffusivity,
+                                diffusion=model.direction)
+        flow = self.flow
         terms = TransportTerms(
-            velocity=self.velocity, shear_rate=fem.Constant(msh, kin.layer_shear),
-            normal=ufl.as_vector((0.0, 1.0)), diffusivity=diffusivity,
-            diffusion=model.direction, layer_indicator=self.chi, dx=ufl.dx(domain=msh),
-            ds=ufl.ds(domain=msh), supg=supg, supg_time_term=supg_tau == "transient",
+            velocity=flow.velocity, shear_rate=flow.shear_rate, normal=flow.normal,
+            diffusivity=flow.diffusivity, diffusion=flow.diffusion,
+            layer_indicator=flow.layer_indicator, dx=ufl.dx(domain=msh), ds=ufl.ds(domain=msh),
+            supg=supg, supg_time_term=supg_tau == "transient",
         )
         self.system = SpeciesSystem(
             self.V, terms, segregation=model.segregation, scheme=scheme,
@@ -437,6 +408,16 @@ class TumblerProblem:
         self.integrals = SpeciesIntegrals(self.system, facets={})
         self.mean = fem.Function(self.V, name="mean_a")
         self._tree: geometry.BoundingBoxTree | None = None
+
+    @property
+    def psi(self) -> fem.Function:
+        """The P2 stream function psi of the velocity (``self.flow.psi``)."""
+        return self.flow.psi
+
+    @property
+    def velocity(self) -> ufl.core.expr.Expr:
+        """The discretely divergence-free velocity curl psi."""
+        return self.flow.velocity
 
     @property
     def dofs(self) -> int:
@@ -456,6 +437,11 @@ class TumblerProblem:
         """<a~> = sum_i c_i a~_i / sum_i c_i in ``self.mean`` (returned)."""
         self.mean.x.array[:] = (C @ self.model.a) / C.sum(axis=1)
         return self.mean
+
+    @property
+    def limits(self) -> tuple[float, float]:
+        """The colour scale of every map: [min a~, max a~] (all small ... all large)."""
+        return float(self.model.a.min()), float(self.model.a.max())
 
     def profile(self, C: np.ndarray, n_points: int) -> tuple[np.ndarray, np.ndarray]:
         """(r, values) of <a~> and each c_i along the 45 deg line (fig. 3.7); values (n_pts, 1+n).
@@ -505,48 +491,67 @@ def rotation_smearing(*, h_layer: float, h_bed: float, dt: float, scheme: str = 
 
 
 # -- the scene --------------------------------------------------------------------------------
+MASS_TOL = 1e-8
+"""Allowed relative change of every species' volume (closed domain; measured <= 2.5e-11)."""
+
+
+def sum_tolerance(*, picard_sweeps: int, picard_tol: float, dt: float) -> float:
+    """Allowed drift max |sum_i c_i - 1| of a run (its ``sum_c`` check).
+
+    Iterated Picard (``picard_sweeps = 0``): sum c = 1 up to the iteration error,
+    ``max(1e-6, 100 picard_tol)`` (measured 1.7e-10 at tol 1e-8). A fixed number of sweeps (the
+    default one: linearly implicit Crank–Nicolson, w_p from the extrapolated state) keeps every
+    species' volume exactly but sum c = 1 only to O(dt^2) by design: the largest drift of a run
+    is about 2 dt^2 (1.0e-4 and 1.1e-4 for the 20-species and bidisperse scenes at dt = 0.0075,
+    1.6e-4 at dt = 0.01; it peaks in the first rotation, when segregation is fastest, and then
+    decays: 4.5e-6 after 10 rotations). The tolerance is ``20 dt^2`` (10x that), at most 1e-2;
+    ``dt`` is the largest step taken.
+    """
+    if picard_sweeps == 0:
+        return max(1e-6, 100.0 * picard_tol)
+    return min(1e-2, 1e-6 + 20.0 * dt**2)
+
+
 def _config_hash(p: Params) -> str:
     relevant = {k: v for k, v in to_jsonable(p).items() if k not in ("outputs", "data")}
     return hashlib.sha256(json.dumps(relevant, sort_keys=True).encode()).hexdigest()[:16]
 
 
-def _label(rotation: float) -> str:
-    return f"{rotation:g}"
+class _Extremes:
+    """Global min/max of c and max |sum c - 1| over every step (local per step, reduced on ask)."""
+
+    def __init__(self, system: SpeciesSystem) -> None:
+        self.system = system
+        self.lo, self.hi, self.drift = math.inf, -math.inf, 0.0
+        self.see(system.C_old)
+
+    def see(self, C: np.ndarray) -> None:
+        own = C[: self.system.n_owned]
+        if own.size:
+            self.lo = min(self.lo, float(own.min()))
+            self.hi = max(self.hi, float(own.max()))
+            self.drift = max(self.drift, float(np.abs(own.sum(axis=1) - 1.0).max()))
+
+    def reduced(self) -> dict[str, float]:
+        """``{"c_min", "c_max", "sum_drift"}`` over all ranks (collective)."""
+        comm = self.system.comm
+        self.lo = comm.allreduce(self.lo, op=MPI.MIN)
+        self.hi = comm.allreduce(self.hi, op=MPI.MAX)
+        self.drift = comm.allreduce(self.drift, op=MPI.MAX)
+        return {"c_min": self.lo, "c_max": self.hi, "sum_drift": self.drift}
 
 
-def _map_figure(problem: TumblerProblem, out: OutputDir, rotation: float) -> None:
-    V, comm = problem.V, problem.comm
-    n_owned = V.dofmap.index_map.size_local
-    xz = comm.gather(V.tabulate_dof_coordinates()[:n_owned, :2], root=0)
-    vals = comm.gather(problem.mean.x.array[:n_owned].copy(), root=0)
-    fig = new_figure(figsize=(6.0, 3.4))
-    if comm.rank == 0:
-        xz, vals = np.concatenate(xz), np.concatenate(vals)
-        ax = fig.add_subplot()
-        art = ax.tripcolor(xz[:, 0], xz[:, 1], vals, shading="gouraud", cmap="viridis")
-        fig.colorbar(art, ax=ax, label="<a~>")
-        x = np.linspace(-1.0, 1.0, 201)
-        ax.plot(x, -problem.model.kinematics.layer_thickness(x), "w-", lw=0.8)
-        ax.plot([0.0, math.sqrt(0.5)], [0.0, -math.sqrt(0.5)], "w--", lw=0.8)
-        ax.set_aspect("equal")
-        ax.set_xlabel("x~")
-        ax.set_ylabel("z~")
-        ax.set_title(f"<a~> after {rotation:g} rotations")
-    out.save_figure(f"maps/rot_{_label(rotation)}.png", fig)
+def _schedule(rn: Params) -> tuple[list[float], list[float], list[float], float]:
+    """Requested rotations, every full turn up to the end, all output rotations, t~_end."""
+    requested = sorted(set(rn.rotations))
+    last = max(requested) if requested else 0.0
+    t_end = TWO_PI * (max(rn.max_rotations, last) if rn.until_steady else last)
+    full_turns = [float(k) for k in range(1, math.floor(t_end / TWO_PI + 1e-9) + 1)]
+    return requested, full_turns, sorted(set(requested) | set(full_turns)), t_end
 
 
-def _profile_figure(profiles: dict[str, dict], r_layer: float, out: OutputDir, data) -> None:
-    fig = new_figure(figsize=(5.0, 3.6))
-    ax = fig.add_subplot()
-    for label, prof in profiles.items():
-        ax.plot(prof["r"], prof["mean"], label=f"{label} rot")
-    for entry in data:
-        ax.plot(entry.r, entry.value, "o", mfc="none", label=f"data {entry.rotation:g} rot")
-    ax.axvline(r_layer, color="r", ls="--", lw=0.8)
-    ax.set_xlabel("r~ (45 deg below the surface)")
-    ax.set_ylabel("<a~>")
-    ax.legend(fontsize=7)
-    out.save_figure("profiles.png", fig)
+def _title(label: str, rotation: float) -> str:
+    return f"{label}, well mixed" if rotation == 0.0 else f"{label} after {rotation_text(rotation)}"
 
 
 def run(config: Mapping[str, Any], out: OutputDir, *, comm: MPI.Comm, quiet: bool = False,
@@ -566,7 +571,7 @@ def run(config: Mapping[str, Any], out: OutputDir, *, comm: MPI.Comm, quiet: boo
     p = config if isinstance(config, Params) else validate(config, SCHEMA)
     start = time.perf_counter()
     model = build_model(p)
-    nm, rn = p.numerics, p.run
+    nm, rn, outputs = p.numerics, p.run, p.outputs
     problem = TumblerProblem(
         model, h_layer=nm.h_layer, h_bed=nm.h_bed, scheme=nm.scheme, dt=nm.dt, supg=nm.supg,
         supg_tau=nm.supg_tau, assembly=nm.assembly,
@@ -574,23 +579,21 @@ def run(config: Mapping[str, Any], out: OutputDir, *, comm: MPI.Comm, quiet: boo
                              sweeps=nm.picard_sweeps or None), closure=nm.closure,
         quadrature_degree=nm.quadrature_degree, comm=comm,
     )
-    system = problem.system
+    system, V = problem.system, problem.V
     system.set_state(problem.well_mixed())
     mass0 = problem.integrals.mass(system.C)
     a0 = float(model.fractions @ model.a)
     r_layer = layer_bottom_on_line(model.kinematics.eps)
+    label = property_label(model.quantity)
+    requested, full_turns, rotations, t_end = _schedule(rn)
+    last = requested[-1] if requested else 0.0
 
-    requested = sorted(set(rn.rotations))
-    last = max(requested) if requested else 0.0
-    t_end = TWO_PI * (max(rn.max_rotations, last) if rn.until_steady else last)
-    full_turns = [float(k) for k in range(1, math.floor(t_end / TWO_PI + 1e-9) + 1)]
-    rotations = sorted(set(requested) | (set(full_turns) if rn.until_steady else set()))
-    outputs = [TWO_PI * rot for rot in rotations]
-
-    previous = fem.Function(problem.V)
-    previous.x.array[:] = a0
-    state: dict[str, Any] = {"profiles": {}, "changes": [], "steady_rotation": None,
-                             "sum_drift": 0.0, "c_min": 1.0, "c_max": 0.0, "rmsd": []}
+    extremes = _Extremes(system)
+    steady = SteadyState(V, a0=a0, measure=rn.steady_measure, tol=rn.steady_tol, t=0.0,
+                         values=problem.mean_property(system.C_old).x.array.copy())
+    profiles: dict[float, tuple[np.ndarray, np.ndarray]] = {}
+    panels: dict[float, np.ndarray] = {}
+    rmsds: list[dict[str, float]] = []
     summary = Summary(out)
     summary.set(scene="tumbler", inputs=to_jsonable(p), groups=model.groups,
                 species={"n": model.n, "a": model.a, "fractions": model.fractions},
@@ -600,51 +603,67 @@ def run(config: Mapping[str, Any], out: OutputDir, *, comm: MPI.Comm, quiet: boo
                 resumed=False)
     summary.flush()
 
+    def write_map(name: str, items: list[tuple[str, np.ndarray]]) -> None:
+        gathered = [gather_nodal(V, values) for _, values in items]
+        fig = new_figure()
+        if comm.rank == 0:
+            fig = map_figure(gathered[0][0], [(title, g[1]) for (title, _), g in
+                                              zip(items, gathered, strict=True)],
+                             eps=model.kinematics.eps, limits=problem.limits, label=label)
+        out.save_figure(name, fig)
+
+    def on_step(stepper: TimeStepper) -> None:
+        extremes.see(system.C_old)
+        steady.step(stepper.t, problem.mean_property(system.C_old).x.array)
+
     def on_output(k: int, t: float, stepper: TimeStepper) -> bool:
         rotation = rotations[k]
         C = system.C_old
-        lo, hi = system.bounds(C)
-        state.update(sum_drift=max(state["sum_drift"], system.sum_drift(C)),
-                     c_min=min(state["c_min"], lo), c_max=max(state["c_max"], hi))
+        mean = problem.mean_property(C).x.array.copy()
         if rotation in requested:
             r, values = problem.profile(C, rn.line_points)
-            label = _label(rotation)
-            state["profiles"][label] = {"r": r.tolist(), "mean": values[:, 0].tolist()}
-            if p.outputs.profiles:
+            profiles[rotation] = (r, values[:, 0])
+            panels[rotation] = mean
+            if outputs.profiles:
                 header = ["r", "mean_a", "in_layer"] + [f"c{i}" for i in range(model.n)]
-                out.write_csv(f"profiles/line_rot_{label}.csv", header,
+                out.write_csv(f"profiles/line_rot_{rotation:g}.csv", header,
                               np.column_stack([r, values[:, 0], r < r_layer, values[:, 1:]]))
             for entry in p.data:
                 if abs(entry.rotation - rotation) < 1e-12:
-                    state["rmsd"].append({"rotation": rotation, "rmsd_bed": rmsd(
+                    rmsds.append({"rotation": rotation, "rmsd_bed": rmsd(
                         r, values[:, 0], entry.r, entry.value, r_min=r_layer)})
-            problem.mean_property(C)
-            if p.outputs.figures:
-                _map_figure(problem, out, rotation)
-            if p.outputs.fields:
-                with FieldWriter(comm, out.file(f"fields/rot_{label}.bp"), [problem.mean],
+            if outputs.figures:
+                write_map(f"maps/rot_{rotation:g}.png", [(_title(label, rotation), mean)])
+            if outputs.fields:
+                problem.mean_property(C)
+                with FieldWriter(comm, out.file(f"fields/rot_{rotation:g}.bp"), [problem.mean],
                                  moving_mesh=False) as writer:
                     writer.write(t)
         stop = False
-        if rn.until_steady and rotation in full_turns:
-            change = steady_change(problem.mean_property(C), previous, a0)
-            previous.x.array[:] = problem.mean.x.array
-            state["changes"].append({"rotation": rotation, "relative_change": change})
-            if change < rn.steady_tol and state["steady_rotation"] is None:
-                state["steady_rotation"] = rotation
-            stop = state["steady_rotation"] is not None and rotation >= last
+        if rotation in full_turns:
+            steady.end_rotation(rotation, mean)
+            stop = rn.until_steady and steady.steady_rotation is not None and rotation >= last
         summary.set(progress={"rotation": rotation, **stepper.counters})
         summary.flush()
         bar.update(rotation=f"{rotation:g}")
         return stop
 
     def get_state():
-        return {"previous_mean": previous.x.array}, state
+        arrays = {**steady.arrays(), **{f"panel_{r:g}": v for r, v in panels.items()}}
+        meta = {"steady": steady.meta(), "extremes": extremes.reduced(), "rmsd": rmsds,
+                "panels": list(panels), "profiles": {f"{r:g}": [a.tolist(), b.tolist()]
+                                                     for r, (a, b) in profiles.items()}}
+        return arrays, meta
 
     def set_state(arrays, meta):
-        previous.x.array[:] = arrays["previous_mean"]
-        state.clear()
-        state.update(meta)
+        steady.restore(arrays, meta["steady"], t=stepper.t,
+                       values=problem.mean_property(system.C_old).x.array.copy())
+        ex = meta["extremes"]
+        extremes.lo, extremes.hi, extremes.drift = ex["c_min"], ex["c_max"], ex["sum_drift"]
+        rmsds[:] = meta["rmsd"]
+        panels.update({r: arrays[f"panel_{r:g}"] for r in meta["panels"]})
+        profiles.update({float(r): (np.array(a), np.array(b))
+                         for r, (a, b) in meta["profiles"].items()})
 
     control = StepControl(scheme=nm.scheme, dt=nm.dt, adaptive=nm.adaptive, tol=nm.tol,
                           norm=nm.error_norm)
@@ -653,29 +672,62 @@ def run(config: Mapping[str, Any], out: OutputDir, *, comm: MPI.Comm, quiet: boo
     stepper = TimeStepper(system, control, checkpoint=policy, state_getter=get_state,
                           state_setter=set_state)
     try:
-        with Progress(len(outputs), comm=comm, enabled=False if quiet else None,
+        with Progress(len(rotations), comm=comm, enabled=False if quiet else None,
                       label="tumbler") as bar:
-            stats = stepper.run(t_end, outputs=outputs, on_output=on_output, resume=resume)
+            stats = stepper.run(t_end, outputs=[TWO_PI * r for r in rotations],
+                                on_output=on_output, on_step=on_step, resume=resume)
         mass = problem.integrals.mass(system.C_old)
         relative = np.abs(mass - mass0) / np.abs(mass0)
-        if p.outputs.figures and state["profiles"]:
-            _profile_figure(state["profiles"], r_layer, out, p.data)
+        ranges = extremes.reduced()
+        t_rot = stats["t"] / TWO_PI
+        if outputs.figures:
+            final = problem.mean_property(system.C_old).x.array.copy()
+            items = [(_title(label, r), v) for r, v in sorted(panels.items())]
+            if t_rot not in panels:
+                items.append((_title(label, t_rot) + " (final)", final))
+            write_map("maps.png", items)
+            finals = [(_title(label, t_rot) + " (final)", final)]
+            if steady.rotations:
+                k = steady.rotations[-1]["rotation"]
+                finals.append((f"{label} averaged over rotation {k:g}", steady.mean))
+            write_map("maps/final.png", finals)
+            if profiles:
+                out.save_figure("profiles.png", profile_figure(
+                    dict(sorted(profiles.items())), r_layer=r_layer, data=p.data, label=label))
+            if steady.rotations:
+                out.save_figure("steady.png", steady_figure(
+                    steady.rotations, tol=rn.steady_tol, measure=rn.steady_measure,
+                    steady_rotation=steady.steady_rotation))
+        sum_tol = sum_tolerance(picard_sweeps=nm.picard_sweeps, picard_tol=nm.picard_tol,
+                                dt=stats["dt_used_max"] if stats["steps"] else nm.dt)
+        checks = {
+            "bounds": {"value": [ranges["c_min"], ranges["c_max"]], "limit": [-1e-3, 1 + 1e-3],
+                       "ok": -1e-3 <= ranges["c_min"] and ranges["c_max"] <= 1 + 1e-3},
+            "sum_c": {"value": ranges["sum_drift"], "limit": sum_tol,
+                      "ok": ranges["sum_drift"] <= sum_tol},
+            "volume": {"value": float(relative.max()), "limit": MASS_TOL,
+                       "ok": float(relative.max()) <= MASS_TOL},
+        }
         summary.data.pop("progress", None)
-        summary.complete(
+        summary.set(
             resumed=stats["resumed_from"] is not None,
             run_time_s=time.perf_counter() - start,
-            time={"t_end": stats["t"], "rotations": stats["t"] / TWO_PI},
+            time={"t_end": stats["t"], "rotations": t_rot},
             solver={"scheme": nm.scheme, "adaptive": nm.adaptive, "dt": nm.dt, **stats},
             conservation={"relative_mass_error": relative, "worst": float(relative.max())},
-            concentration={"min": state["c_min"], "max": state["c_max"]},
-            sum_drift=state["sum_drift"],
-            steady={"detected": state["steady_rotation"] is not None,
-                    "rotation": state["steady_rotation"], "tol": rn.steady_tol,
-                    "changes": state["changes"]},
-            profiles_rotations=list(state["profiles"]),
-            rmsd=state["rmsd"],
+            concentration={"min": ranges["c_min"], "max": ranges["c_max"]},
+            sum_drift=ranges["sum_drift"],
+            steady=steady.summary(),
+            profiles_rotations=[f"{r:g}" for r in sorted(profiles)],
+            rmsd=rmsds,
             layer_bottom_on_line=r_layer,
+            checks=checks,
         )
+        failed = [name for name, c in checks.items() if not c["ok"]]
+        if failed:
+            raise FemsegError("run", f"failed checks: {', '.join(failed)}",
+                              "; ".join(f"{n} <= {checks[n]['limit']}" for n in failed))
+        summary.complete()
     except BaseException as err:
         summary.fail(err)
         raise

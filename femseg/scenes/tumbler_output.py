@@ -1,0 +1,247 @@
+"""Post-processing of the tumbler scene: the steady-state measure and the figures (sec. 3.4).
+
+Steady state. The kinematics are steady, so a steady state of eq. (3.11) is a field that no
+longer changes in time. A pattern sampled once per rotation is a poor test of that: material
+circulates on closed streamlines whose periods (1.9-3.5 t~) differ from the rotation period
+2 pi, and the bed carries what the layer deposited without diffusion, so a transient of the
+pattern keeps circulating at the streamline periods, decaying only by what each pass through the
+layer mixes. Measured on the bidisperse scene (``demos/tumbler_bidisperse.toml``, <a~> sampled
+every 1/16 rotation for 20 rotations, two meshes): the rotation-averaged pattern changes by
+4e-2, 3e-3, 9e-4, 3e-4 after 3, 4, 5, 10 rotations, while the pattern itself oscillates about
+that average (81 % of it in the bed between the small-particle core and the large-particle
+rim, 0.5 < r~ < 0.9; spectral peaks at periods 3.2-3.5 t~) with an RMS amplitude of 3.3 % of
+the segregation at rotation 10, decaying by a factor 0.89 per rotation (mesh-independent:
+0.0232 vs 0.0234 on h = 0.01/0.02 and 0.0075/0.0125). The snapshot-to-snapshot change
+(the earlier measure) samples that oscillation: 0.023 after 10 rotations, below 0.01 only
+after 18.
+
+:class:`SteadyState` therefore measures, for rotation k (t~ in [2 pi (k - 1), 2 pi k]), with
+d = <a~> - a0 (a0 the well-mixed value) and the lumped-mass L2 norm ||f||^2 = sum_j m_j f_j^2:
+
+* ``change`` = ||d_k - d_(k-1)|| / ||d_k||, d_k the time average of d over the rotation
+  (trapezoidal rule over the steps; d_0 = 0) — the criterion of ``steady_measure = "mean"``
+  (the default): the *mean pattern* is steady when ``change < steady_tol``;
+* ``oscillation`` = the RMS over the rotation of ||d(t) - d_k|| / ||d_k||: what still moves
+  about the steady mean (reported, plotted);
+* ``snapshot`` = ||d(2 pi k) - d(2 pi (k - 1))|| / ||d(2 pi k)||, the criterion of
+  ``steady_measure = "snapshot"`` (the pattern itself has stopped moving, including the
+  circulating oscillation).
+
+Figures share one colour scale, [min a~, max a~] of the mixture (all small to all large), so
+panels at different rotations can be compared; titles say "1 rotation", "1/4 rotation",
+"2 rotations".
+"""
+
+from __future__ import annotations
+
+import dolfinx_solver  # noqa: F401  (must precede dolfinx)
+
+import math
+from collections.abc import Mapping, Sequence
+from fractions import Fraction
+from typing import Any
+
+import numpy as np
+import ufl
+from dolfinx import fem, la
+from matplotlib.figure import Figure
+from mpi4py import MPI
+
+from femseg.errors import require_choice
+from femseg.output import new_figure
+
+__all__ = ["STEADY_MEASURES", "SteadyState", "gather_nodal", "map_figure", "profile_figure",
+           "property_label", "rotation_text", "steady_figure"]
+
+STEADY_MEASURES = {"mean": "change", "snapshot": "snapshot"}
+"""``run.steady_measure`` -> the per-rotation entry it compares with ``run.steady_tol``."""
+
+
+def rotation_text(rotation: float) -> str:
+    """``"1 rotation"``, ``"1/4 rotation"``, ``"2 rotations"``, ``"0.3 rotations"``."""
+    frac = Fraction(rotation).limit_denominator(8)
+    if 0.0 < rotation <= 1.0 and abs(float(frac) - rotation) < 1e-12:
+        return f"{frac} rotation"
+    return f"{rotation:g} rotations"
+
+
+def property_label(quantity: str) -> str:
+    """Mathtext label of the mean property: ``<a~>`` (size) or ``<rho~>`` (density)."""
+    symbol = r"\tilde{a}" if quantity == "size" else r"\tilde{\rho}"
+    return rf"$\langle {symbol} \rangle$"
+
+
+class SteadyState:
+    """Per-rotation steady-state measures of <a~> (module docstring).
+
+    Call :meth:`step` after every accepted step and :meth:`end_rotation` at every full turn.
+    The accumulators are arrays over the P1 dofs (rank-independent checkpoints: :meth:`arrays`,
+    :meth:`meta`, :meth:`restore`).
+
+    Args:
+        V: the P1 space of <a~>.
+        a0: the well-mixed value of <a~>.
+        measure: ``"mean"`` or ``"snapshot"`` (which measure decides).
+        tol: the steady-state tolerance.
+        t: start time; values: <a~> at ``t`` (local dofs).
+    """
+
+    def __init__(self, V: fem.FunctionSpace, *, a0: float, measure: str, tol: float, t: float,
+                 values: np.ndarray) -> None:
+        self.measure = require_choice("run.steady_measure", measure, tuple(STEADY_MEASURES))
+        self.tol = tol
+        self.a0 = a0
+        self.comm = V.mesh.comm
+        self.n_owned = V.dofmap.index_map.size_local
+        mass = fem.assemble_vector(fem.form(ufl.TestFunction(V) * ufl.dx))
+        mass.scatter_reverse(la.InsertMode.add)
+        self.weights = mass.array[: self.n_owned].copy()
+        n = values.size
+        self.sum = np.zeros(n)
+        self.sum2 = np.zeros(n)
+        self.previous_mean = np.zeros(n)
+        self.previous_snapshot = np.zeros(n)
+        self.rotations: list[dict[str, float]] = []
+        self.steady_rotation: float | None = None
+        self.span = 0.0
+        self.mean = np.zeros(n)
+        self._t = t
+        self._d = values - a0
+
+    def _norm(self, f: np.ndarray) -> float:
+        local = float(np.dot(self.weights, f[: self.n_owned] ** 2))
+        return math.sqrt(self.comm.allreduce(local, op=MPI.SUM))
+
+    def step(self, t: float, values: np.ndarray) -> None:
+        """Add the trapezoid of the step ``[previous t, t]`` (local, no communication)."""
+        h = t - self._t
+        d = values - self.a0
+        self.sum += 0.5 * h * (self._d + d)
+        self.sum2 += 0.5 * h * (self._d**2 + d**2)
+        self.span += h
+        self._t, self._d = t, d
+
+    def end_rotation(self, rotation: float, values: np.ndarray) -> dict[str, float]:
+        """Close rotation ``rotation`` (at ``t = 2 pi rotation``); returns its measures."""
+        d = values - self.a0
+        mean = self.sum / self.span
+        ref = self._norm(mean)
+        local = float(np.dot(self.weights, self.sum2[: self.n_owned])) / self.span
+        variance = self.comm.allreduce(local, op=MPI.SUM) - ref**2
+        entry = {
+            "rotation": rotation,
+            "change": self._norm(mean - self.previous_mean) / ref if ref > 0 else math.inf,
+            "oscillation": math.sqrt(max(variance, 0.0)) / ref if ref > 0 else math.inf,
+            "snapshot": (self._norm(d - self.previous_snapshot) / self._norm(d)
+                         if self._norm(d) > 0 else math.inf),
+        }
+        self.rotations.append(entry)
+        if self.steady_rotation is None and entry[STEADY_MEASURES[self.measure]] < self.tol:
+            self.steady_rotation = rotation
+        self.mean = mean + self.a0
+        self.previous_mean, self.previous_snapshot = mean, d
+        self.sum, self.sum2, self.span = np.zeros_like(d), np.zeros_like(d), 0.0
+        return entry
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        """Accumulators for a checkpoint (arrays over the local dofs)."""
+        return {"steady_sum": self.sum, "steady_sum2": self.sum2,
+                "steady_previous_mean": self.previous_mean,
+                "steady_previous_snapshot": self.previous_snapshot}
+
+    def meta(self) -> dict[str, Any]:
+        """Scalars and the per-rotation measures for a checkpoint."""
+        return {"span": self.span, "rotations": self.rotations,
+                "steady_rotation": self.steady_rotation}
+
+    def restore(self, arrays: Mapping[str, np.ndarray], meta: Mapping[str, Any], *, t: float,
+                values: np.ndarray) -> None:
+        """Continue from a checkpoint taken at ``t`` with <a~> = ``values``."""
+        self.sum, self.sum2 = arrays["steady_sum"].copy(), arrays["steady_sum2"].copy()
+        self.previous_mean = arrays["steady_previous_mean"].copy()
+        self.previous_snapshot = arrays["steady_previous_snapshot"].copy()
+        self.span, self.rotations = meta["span"], list(meta["rotations"])
+        self.steady_rotation = meta["steady_rotation"]
+        self._t, self._d = t, values - self.a0
+
+    def summary(self) -> dict[str, Any]:
+        """The ``steady`` entry of summary.json."""
+        return {"detected": self.steady_rotation is not None, "rotation": self.steady_rotation,
+                "measure": self.measure, "tol": self.tol, "rotations": self.rotations}
+
+
+def gather_nodal(V: fem.FunctionSpace, values: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    """Owned dof coordinates ``(n, 2)`` and ``values`` of all ranks on rank 0 (None elsewhere)."""
+    comm = V.mesh.comm
+    n = V.dofmap.index_map.size_local
+    xz = comm.gather(V.tabulate_dof_coordinates()[:n, :2], root=0)
+    vals = comm.gather(np.asarray(values)[:n].copy(), root=0)
+    if comm.rank != 0:
+        return None
+    return np.concatenate(xz), np.concatenate(vals)
+
+
+def map_figure(xz: np.ndarray, panels: Sequence[tuple[str, np.ndarray]], *, eps: float,
+               limits: tuple[float, float], label: str, ncols: int = 3) -> Figure:
+    """Maps of <a~> (fig. 3.6), one panel per ``(title, values)``, one shared colour scale.
+
+    The layer bottom (solid) and the 45 deg line of fig. 3.7 (dashed) are drawn in white.
+    """
+    ncols = max(1, min(ncols, len(panels)))
+    nrows = math.ceil(len(panels) / ncols)
+    fig = new_figure(figsize=(3.4 * ncols + 0.9, 1.9 * nrows + 0.5))
+    axes = np.atleast_1d(fig.subplots(nrows, ncols, squeeze=False)).ravel()
+    x = np.linspace(-1.0, 1.0, 201)
+    art = None
+    for ax, (title, values) in zip(axes, panels, strict=False):
+        art = ax.tripcolor(xz[:, 0], xz[:, 1], values, shading="gouraud", cmap="viridis",
+                           vmin=limits[0], vmax=limits[1])
+        ax.plot(x, -eps * np.sqrt(1.0 - x**2), "w-", lw=0.8)
+        ax.plot([0.0, math.sqrt(0.5)], [0.0, -math.sqrt(0.5)], "w--", lw=0.8)
+        ax.set_aspect("equal")
+        ax.set_xlabel(r"$\tilde{x}$")
+        ax.set_ylabel(r"$\tilde{z}$")
+        ax.set_title(title, fontsize=9)
+    for ax in axes[len(panels):]:
+        ax.set_visible(False)
+    fig.colorbar(art, ax=list(axes[: len(panels)]), label=label, shrink=0.9)
+    return fig
+
+
+def profile_figure(profiles: Mapping[float, tuple[np.ndarray, np.ndarray]], *, r_layer: float,
+                   data: Sequence[Any], label: str) -> Figure:
+    """<a~> along the 45 deg line (fig. 3.7) per rotation, data points, the layer bottom."""
+    fig = new_figure(figsize=(5.0, 3.6))
+    ax = fig.add_subplot()
+    for rotation, (r, values) in profiles.items():
+        ax.plot(r, values, label=rotation_text(rotation))
+    for entry in data:
+        ax.plot(entry.r, entry.value, "o", mfc="none",
+                label=f"data, {rotation_text(entry.rotation)}")
+    ax.axvline(r_layer, color="r", ls="--", lw=0.8, label="layer bottom")
+    ax.set_xlabel(r"$\tilde{r}$ (45$^\circ$ below the surface)")
+    ax.set_ylabel(label)
+    ax.legend(fontsize=7)
+    return fig
+
+
+def steady_figure(rotations: Sequence[Mapping[str, float]], *, tol: float, measure: str,
+                  steady_rotation: float | None) -> Figure:
+    """The steady-state measures per rotation (log scale), the tolerance, the detection."""
+    fig = new_figure(figsize=(5.4, 3.6))
+    ax = fig.add_subplot()
+    k = [entry["rotation"] for entry in rotations]
+    names = {"change": "change of the rotation average", "oscillation": "oscillation (RMS)",
+             "snapshot": "snapshot change"}
+    for key, style in (("change", "o-"), ("oscillation", "s--"), ("snapshot", "^:")):
+        values = [entry[key] for entry in rotations]
+        ax.semilogy(k, values, style, ms=4,
+                    label=names[key] + (" (criterion)" if key == STEADY_MEASURES[measure] else ""))
+    ax.axhline(tol, color="k", lw=0.8, label=f"tolerance {tol:g}")
+    if steady_rotation is not None:
+        ax.axvline(steady_rotation, color="g", lw=0.8,
+                   label=f"steady after {rotation_text(steady_rotation)}")
+    ax.set_xlabel("rotation")
+    ax.set_ylabel("relative to the segregation")
+    ax.legend(fontsize=7)
+    return fig

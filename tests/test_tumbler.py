@@ -181,12 +181,40 @@ def test_bad_inputs_name_the_field(sections, field, mpi_tmp_path):
     assert info.value.field == field
 
 
-def test_density_mixture_heavy_particles_sink():
-    model = _model(mixture={"property": "density", "distribution": "discrete",
-                            "values": [1.0, 2.0], "rho0": "2500 kg/m^3"})
-    # w_p,i = gamma sum_j S_ij c_j is upward-positive: the light species 0 rises
-    assert model.segregation[0, 1] > 0.0
-    assert model.a.tolist() == [1.0, 2.0]
+def _layer_centroids(problem):
+    """z~ of each species' centre of volume inside the flowing layer."""
+    comm, system = problem.comm, problem.system
+    chi, z = problem.flow.layer_indicator, ufl.SpatialCoordinate(problem.mesh)[1]
+    c = fem.Function(problem.V)
+    out = []
+    for i in range(system.n):
+        c.x.array[:] = system.C_old[:, i]
+        num = comm.allreduce(fem.assemble_scalar(fem.form(chi * c * z * ufl.dx)), op=MPI.SUM)
+        den = comm.allreduce(fem.assemble_scalar(fem.form(chi * c * ufl.dx)), op=MPI.SUM)
+        out.append(num / den)
+    return out
+
+
+@pytest.mark.parametrize(("mixture", "rising"), [
+    ({"property": "density", "distribution": "discrete", "values": [1.0, 2.0],
+      "rho0": "2500 kg/m^3"}, 0),  # the light species rises, the heavy one sinks (eq. 3.12)
+    ({"distribution": "discrete", "values": [0.5, 1.0]}, 1),  # the large species rises (eq. 3.3)
+])
+def test_segregation_direction_in_the_layer(mixture, rising):
+    """From a well-mixed start the rising species' centre of volume in the layer moves up and
+    the other's down (measured after t~ = 0.5: 0.0078 apart for density, 0.0135 for size, about
+    the mixed centroid -4 eps/(3 pi)). A sign error in S, in its scaling or in n_hat fails."""
+    model = _model(mixture=mixture)
+    if mixture.get("property") == "density":
+        assert model.segregation[0, 1] > 0.0  # w_p is upward-positive: the light species 0 rises
+        assert model.a.tolist() == [1.0, 2.0]
+    problem = _problem(model)
+    problem.system.set_state(problem.well_mixed())
+    TimeStepper(problem.system, StepControl(scheme="cn", dt=0.05)).run(0.5)
+    z_up, z_down = (_layer_centroids(problem)[k] for k in (rising, 1 - rising))
+    mixed = -4.0 * model.kinematics.eps / (3.0 * math.pi)
+    assert z_up - z_down > 0.003
+    assert z_down < mixed < z_up
 
 
 def _scene_config(**run):

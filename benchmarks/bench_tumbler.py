@@ -17,6 +17,11 @@ error estimate) to tolerance X from dt = 0.01 instead of a fixed step.
 ``--smearing H_LAYER:H_BED:DT[:SCHEME] ...`` measures only the one-rotation smearing of a steady
 banded pattern (:func:`femseg.scenes.tumbler.rotation_smearing`).
 
+``--quick [STEPS]`` times the 20-species rotation of the scene defaults (0.0075:0.0125:0.0075,
+Crank–Nicolson, one Picard sweep) for STEPS steps (default 84, a tenth of a rotation) and prints
+the set-up and per-step times: a short same-run comparison of two code versions (run it with
+each tree's Python in turn; the numbers of BENCHMARKS.md are the full rotation).
+
 Samples of every run are saved to ``--save/<case>_<setting>.npz``; a setting whose file exists
 is not rerun (so the reference is computed once). Results: benchmarks/results/tumbler.md.
 """
@@ -107,12 +112,38 @@ def smearing_table(settings: list[str], *, supg_tau: str) -> None:
             print(f"| {setting} | {value:.4f} | {wall:.1f} |")
 
 
+def quick(steps: int) -> None:
+    """Print set-up and per-step wall times of the scene defaults on poly20 (slowest rank)."""
+    comm = MPI.COMM_WORLD
+    model = tumbler.build_model(validate({"mixture": CASES["poly20"]}, tumbler.SCHEMA))
+    numerics = validate({}, tumbler.SCHEMA).numerics
+    comm.barrier()
+    start = time.perf_counter()
+    problem = tumbler.TumblerProblem(model, h_layer=numerics.h_layer, h_bed=numerics.h_bed,
+                                     dt=numerics.dt, supg_tau=numerics.supg_tau,
+                                     picard=PicardOptions(sweeps=numerics.picard_sweeps))
+    system = problem.system
+    system.set_state(problem.well_mixed())
+    comm.barrier()
+    setup = time.perf_counter() - start
+    TimeStepper(system, StepControl(scheme="cn", dt=numerics.dt)).run(numerics.dt * steps)
+    comm.barrier()
+    wall = time.perf_counter() - start - setup
+    if comm.rank == 0:
+        print(f"poly20 {numerics.h_layer:g}:{numerics.h_bed:g}:{numerics.dt:g}, {comm.size} "
+              f"rank(s), {problem.dofs} dofs/species: set-up {setup:.2f} s, {steps} steps "
+              f"{wall:.2f} s ({1e3 * wall / steps:.1f} ms/step), sum drift "
+              f"{system.sum_drift(system.C_old):.2e}")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--case", choices=sorted(CASES), default="bidisperse")
     parser.add_argument("--reference", help="h_layer:h_bed:dt of the reference")
     parser.add_argument("--smearing", nargs="+", metavar="H_LAYER:H_BED:DT[:SCHEME]",
                         help="only measure the rotation smearing (tumbler.rotation_smearing)")
+    parser.add_argument("--quick", nargs="?", type=int, const=84, metavar="STEPS",
+                        help="time STEPS steps of the 20-species scene defaults and exit")
     parser.add_argument("--settings", nargs="+", default=[])
     parser.add_argument("--rotations", type=float, default=1.0)
     parser.add_argument("--scheme", default="cn")
@@ -126,6 +157,9 @@ def main() -> None:
     parser.add_argument("--save", default="/tmp/tumbler_bench")
     args = parser.parse_args()
     comm = MPI.COMM_WORLD
+    if args.quick:
+        quick(args.quick)
+        return
     if args.smearing:
         smearing_table(args.smearing, supg_tau=args.supg_tau)
         return

@@ -575,11 +575,11 @@ class BulkKinematics:
     converts at its boundary. The shear rate is :attr:`BulkVelocity.shear_rate` clipped at 0
     (its L2 projection undershoots slightly near the outlet corners), so D >= 0. The bulk does
     not segregate (layer indicator 0 unless given; percolation would act along ``(0, 1)``). The
-    model is steady (eq. 5.4 does not depend on ``t``). On the domain the bulk velocity was computed on, the attributes are the
-    :class:`BulkVelocity`'s own Functions; :meth:`update` with any other domain (the moving bulk
-    region of a discharge, a remeshed domain) interpolates them onto that domain's *current*
-    geometry (Lagrange degree ``degree``; nodes outside the hopper get zero), rebuilding the
-    Functions when the domain object changes.
+    model is steady (eq. 5.4 does not depend on ``t``). On the domain the bulk velocity was
+    computed on, the attributes are the :class:`BulkVelocity`'s own Functions; :meth:`update`
+    with any other domain (the moving bulk region of a discharge, a remeshed domain)
+    interpolates them onto that domain's *current* geometry (Lagrange degree ``degree``; nodes
+    outside the hopper get zero), rebuilding the Functions when the domain object changes.
 
     Args:
         bulk: the computed bulk velocity (:func:`solve_bulk_velocity`).

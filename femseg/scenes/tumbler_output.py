@@ -1,4 +1,5 @@
-"""Post-processing of the tumbler scene: the steady-state measure and the figures (sec. 3.4).
+"""Post-processing of the tumbler scene (sec. 3.4): the 45 deg line of fig. 3.7 and the RMSD
+against data, point values, the steady-state measure and the figures.
 
 Steady state. The kinematics are steady, so a steady state of eq. (3.11) is a field that no
 longer changes in time. A pattern sampled once per rotation is a poor test of that: material
@@ -43,20 +44,103 @@ from typing import Any
 
 import numpy as np
 import ufl
-from dolfinx import fem, la
+from dolfinx import fem, geometry, la
 from matplotlib.figure import Figure
 from mpi4py import MPI
 
-from femseg.errors import require_choice
+from femseg.errors import FemsegError, require_choice, require_range
 from femseg.output import new_figure
 
-__all__ = ["STEADY_MEASURES", "SteadyState", "gather_nodal", "map_figure", "profile_figure",
-           "property_label", "rotation_text", "steady_figure"]
+__all__ = ["STEADY_MEASURES", "SteadyState", "evaluate_at_points", "gather_nodal",
+           "layer_bottom_on_line", "map_figure", "profile_figure", "property_label",
+           "radial_line", "rmsd", "rotation_text", "steady_figure"]
 
 STEADY_MEASURES = {"mean": "change", "snapshot": "snapshot"}
 """``run.steady_measure`` -> the per-rotation entry it compares with ``run.steady_tol``."""
 
 
+# -- the 45 deg line of fig. 3.7, RMSD, point values ---------------------------------------
+def radial_line(n: int, *, r_max: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+    """Points r (cos -45 deg, sin -45 deg), 0 <= r <= r_max: the line of fig. 3.7.
+
+    Returns:
+        ``(r, points)`` with ``points`` of shape ``(n, 3)``.
+    """
+    r = np.linspace(0.0, r_max, n)
+    points = np.zeros((n, 3))
+    points[:, 0] = r / math.sqrt(2.0)
+    points[:, 1] = -r / math.sqrt(2.0)
+    return r, points
+
+
+def layer_bottom_on_line(eps: float) -> float:
+    """r~ where the 45 deg line crosses the layer bottom: r sin45 = eps sqrt(1 - r^2 cos^2 45).
+
+    Squaring, r^2/2 = eps^2 (1 - r^2/2), so r = eps sqrt(2/(1 + eps^2)).
+    """
+    eps = require_range("eps", eps, 0.0, 1.0, lo_open=True, hi_open=True)
+    return eps * math.sqrt(2.0 / (1.0 + eps**2))
+
+
+def rmsd(r_model: np.ndarray, a_model: np.ndarray, r_data: np.ndarray, a_data: np.ndarray, *,
+         r_min: float = 0.0) -> float:
+    """Root-mean-square deviation sqrt(sum_j (a_t - a_s)^2 / n) over data with r > r_min (sec. 3.4).
+
+    The model profile is interpolated linearly to the data positions; ``r_min`` is the layer
+    bottom on the line when only the fixed bed is compared, as in the seed.
+
+    Raises:
+        FemsegError: mismatched data, or no data point beyond ``r_min``.
+    """
+    r_data, a_data = np.asarray(r_data, float), np.asarray(a_data, float)
+    if r_data.shape != a_data.shape or r_data.ndim != 1:
+        raise FemsegError("data", f"{r_data.size} positions for {a_data.size} values",
+                          "equally many r and value entries")
+    keep = r_data > r_min
+    if not keep.any():
+        raise FemsegError("data.r", f"no point beyond the layer bottom r = {r_min:.4g}",
+                          f"data points with {r_min:.4g} < r <= 1")
+    theory = np.interp(r_data[keep], r_model, a_model)
+    return float(np.sqrt(np.mean((theory - a_data[keep]) ** 2)))
+
+
+def evaluate_at_points(
+    f: fem.Function, points: np.ndarray, *, tree: geometry.BoundingBoxTree | None = None
+) -> np.ndarray:
+    """Values of a scalar Function at ``points`` (n, 3) on every rank; NaN outside the mesh.
+
+    Each rank evaluates the points in its owned cells; the results are summed over ranks and
+    divided by the number of ranks that found each point (a point on a partition boundary is
+    found twice with equal values). ``tree``: a cached bounding-box tree of the owned cells.
+    """
+    msh = f.function_space.mesh
+    tdim = msh.topology.dim
+    n_owned = msh.topology.index_map(tdim).size_local
+    if tree is None:
+        tree = geometry.bb_tree(msh, tdim, entities=np.arange(n_owned, dtype=np.int32))
+    candidates = geometry.compute_collisions_points(tree, points)
+    colliding = geometry.compute_colliding_cells(msh, candidates, points)
+    index, cells = [], []
+    for i in range(points.shape[0]):
+        links = colliding.links(i)
+        if links.size:
+            index.append(i)
+            cells.append(links[0])
+    values = np.zeros(points.shape[0])
+    found = np.zeros(points.shape[0])
+    if index:
+        found_values = f.eval(points[index], np.asarray(cells, dtype=np.int32))
+        values[index] = np.reshape(found_values, (len(index), -1))[:, 0]
+        found[index] = 1.0
+    total = np.zeros_like(values)
+    count = np.zeros_like(found)
+    msh.comm.Allreduce(values, total, op=MPI.SUM)
+    msh.comm.Allreduce(found, count, op=MPI.SUM)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(count > 0, total / np.maximum(count, 1.0), np.nan)
+
+
+# -- wording, measures, figures --------------------------------------------------------------
 def rotation_text(rotation: float) -> str:
     """``"1 rotation"``, ``"1/4 rotation"``, ``"2 rotations"``, ``"0.3 rotations"``."""
     frac = Fraction(rotation).limit_denominator(8)

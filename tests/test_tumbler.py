@@ -311,3 +311,30 @@ def test_adaptive_step_grows_with_step_independent_tau(mpi_tmp_path):
     assert solver["steps"] < 60
     assert solver["error_max"] <= cfg["numerics"]["tol"]
     assert np.isclose(solver["t"], 0.5 * math.pi)
+
+
+def test_one_sweep_scene_iterates_its_start_up(mpi_tmp_path):
+    """From the well-mixed start w_p switches on at t = 0: one linearly implicit sweep per step
+    drifts sum c by 3.3e-3 in the first steps here (h 0.025:0.05, dt 0.02); the scene iterates
+    the steps before t~ = STARTUP and drifts 8.7e-4, within its stated 20 dt^2 tolerance."""
+    comm = MPI.COMM_WORLD
+    mix = {"distribution": "discrete", "values": [0.5, 1.0]}
+    numerics = {"h_layer": 0.025, "h_bed": 0.05, "dt": 0.02}
+    problem = tumbler.TumblerProblem(_model(mixture=mix), **numerics,
+                                     picard=PicardOptions(sweeps=1))
+    system = problem.system
+    system.set_state(problem.well_mixed())
+    drift = []
+    TimeStepper(system, StepControl(scheme="cn", dt=0.02)).run(
+        0.3, on_step=lambda stepper: drift.append(system.sum_drift(system.C_old)))
+    config = {"mixture": mix, "numerics": {**numerics, "picard_sweeps": 1},
+              "run": {"rotations": [0.0, 0.3 / (2 * math.pi)], "until_steady": False,
+                      "line_points": 5},
+              "outputs": {"fields": False, "figures": False, "profiles": False}}
+    summary = tumbler.run(config, OutputDir.create(mpi_tmp_path / "s", comm=comm), comm=comm,
+                          quiet=True)
+    assert summary["solver"]["picard"] > summary["solver"]["steps"]  # the start-up iterated
+    assert summary["sum_drift"] < 0.4 * max(drift)
+    limit = tumbler.sum_tolerance(picard_sweeps=1, picard_tol=1e-8, dt=0.02)
+    assert summary["checks"]["sum_c"]["limit"] == pytest.approx(limit) == 1e-6 + 20 * 0.02**2
+    assert summary["sum_drift"] < limit

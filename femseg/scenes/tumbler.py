@@ -40,10 +40,21 @@ species' volume is conserved to round-off in the closed domain).
 Outputs (``out``): ``summary.json``; per requested rotation ``profiles/line_rot_<k>.csv`` (the
 mean property <a~> = sum_i c_i a~_i along the radial line 45 deg below the surface from the
 surface midpoint, fig. 3.7, with the species concentrations), ``maps/rot_<k>.png`` (fig. 3.6)
-and ``fields/rot_<k>.bp`` (ParaView); ``profiles.png`` (all profiles, layer bottom marked);
-``rmsd`` against user data points ([[data]] tables) in the bed, as in sec. 3.4. A steady state
-is detected when the relative change of <a~> over one rotation,
-||<a~>_k - <a~>_(k-1)||_L2 / ||<a~>_k - <a~>_0||_L2, falls below ``run.steady_tol``.
+and ``fields/rot_<k>.bp`` (ParaView); ``maps.png`` (every requested rotation and the final
+state, one colour scale), ``maps/final.png`` (the final state and its last rotation average),
+``profiles.png`` (all profiles, layer bottom marked), ``steady.png`` (the steady-state measures
+per rotation); ``rmsd`` against user data points ([[data]] tables) in the bed, as in sec. 3.4.
+
+Steady state (``run.until_steady``): the run continues until the rotation-averaged <a~> changes
+by less than ``run.steady_tol`` (relative, per rotation; ``run.steady_measure = "mean"``) and
+the last requested rotation is reached, or ``run.max_rotations``; ``"snapshot"`` asks instead
+that <a~> at whole rotations stop changing, which the slowly decaying circulation of the
+pattern delays by many rotations. The measures, and why, are in
+:mod:`femseg.scenes.tumbler_output`.
+
+Checks (the run fails if one fails): concentrations within [-1e-3, 1 + 1e-3] at every step;
+every species' volume conserved to :data:`MASS_TOL`; sum_i c_i = 1 within
+:func:`sum_tolerance` at every step.
 
 Checkpoints go to ``checkpoint/`` every ``run.checkpoint_every`` steps (rank-independent, see
 :mod:`femseg.checkpoint`); ``resume=True`` continues from the newest one.
@@ -58,7 +69,7 @@ import json
 import math
 import time
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -417,6 +428,14 @@ def rotation_smearing(*, h_layer: float, h_bed: float, dt: float, scheme: str = 
 MASS_TOL = 1e-8
 """Allowed relative change of every species' volume (closed domain; measured <= 2.5e-11)."""
 
+STARTUP = 0.05
+"""Steps that start before t~ = STARTUP iterate Picard to ``picard_tol`` even with
+``picard_sweeps > 0``. From the well-mixed start w_p switches on at t = 0, and one linearly
+implicit sweep, extrapolating w_p from the first levels, sees that jump: sum_i c_i drifted by
+3.6e-3 (bidisperse) and 2.3e-3 (20 species) in the first steps at dt~ = 0.0075, against
+3.0e-4 and 2.5e-4 with the first 7 steps (t~ < 0.05) iterated and 2e-4 later in the run. Cost:
+7 iterated steps of the 838 of a rotation."""
+
 
 def sum_tolerance(*, picard_sweeps: int, picard_tol: float, dt: float) -> float:
     """Allowed drift max |sum_i c_i - 1| of a run (its ``sum_c`` check).
@@ -424,11 +443,11 @@ def sum_tolerance(*, picard_sweeps: int, picard_tol: float, dt: float) -> float:
     Iterated Picard (``picard_sweeps = 0``): sum c = 1 up to the iteration error,
     ``max(1e-6, 100 picard_tol)`` (measured 1.7e-10 at tol 1e-8). A fixed number of sweeps (the
     default one: linearly implicit Crank–Nicolson, w_p from the extrapolated state) keeps every
-    species' volume exactly but sum c = 1 only to O(dt^2) by design: the largest drift of a run
-    is about 2 dt^2 (1.0e-4 and 1.1e-4 for the 20-species and bidisperse scenes at dt = 0.0075,
-    1.6e-4 at dt = 0.01; it peaks in the first rotation, when segregation is fastest, and then
-    decays: 4.5e-6 after 10 rotations). The tolerance is ``20 dt^2`` (10x that), at most 1e-2;
-    ``dt`` is the largest step taken.
+    species' volume exactly but sum c = 1 only to O(dt^2) by design. With the start-up iterated
+    (:data:`STARTUP`) the largest drift of a run, taken over every step, is about 5 dt^2 (3.0e-4
+    and 2.5e-4 for the bidisperse and 20-species scenes at dt = 0.0075, in the first rotation,
+    when segregation is fastest; it then decays: 4.5e-6 after 10 rotations). The tolerance is
+    ``20 dt^2`` (4x that), at most 1e-2; ``dt`` is the largest step taken.
     """
     if picard_sweeps == 0:
         return max(1e-6, 100.0 * picard_tol)
@@ -511,6 +530,13 @@ def run(config: Mapping[str, Any], out: OutputDir, *, comm: MPI.Comm, quiet: boo
     requested, full_turns, rotations, t_end = _schedule(rn)
     last = requested[-1] if requested else 0.0
 
+    configured = system.picard
+    iterated = replace(configured, sweeps=None)
+
+    def start_up(t: float) -> None:  # the Picard options of the step that starts at t
+        system.picard = iterated if t < STARTUP else configured
+
+    start_up(0.0)
     extremes = _Extremes(system)
     steady = SteadyState(V, a0=a0, measure=rn.steady_measure, tol=rn.steady_tol, t=0.0,
                          values=problem.mean_property(system.C_old).x.array.copy())
@@ -536,6 +562,7 @@ def run(config: Mapping[str, Any], out: OutputDir, *, comm: MPI.Comm, quiet: boo
         out.save_figure(name, fig)
 
     def on_step(stepper: TimeStepper) -> None:
+        start_up(stepper.t)
         extremes.see(system.C_old)
         steady.step(stepper.t, problem.mean_property(system.C_old).x.array)
 
@@ -579,6 +606,7 @@ def run(config: Mapping[str, Any], out: OutputDir, *, comm: MPI.Comm, quiet: boo
         return arrays, meta
 
     def set_state(arrays, meta):
+        start_up(stepper.t)
         steady.restore(arrays, meta["steady"], t=stepper.t,
                        values=problem.mean_property(system.C_old).x.array.copy())
         ex = meta["extremes"]

@@ -6,15 +6,27 @@ longer changes in time. A pattern sampled once per rotation is a poor test of th
 circulates on closed streamlines whose periods (1.9-3.5 t~) differ from the rotation period
 2 pi, and the bed carries what the layer deposited without diffusion, so a transient of the
 pattern keeps circulating at the streamline periods, decaying only by what each pass through the
-layer mixes. Measured on the bidisperse scene (``demos/tumbler_bidisperse.toml``, <a~> sampled
-every 1/16 rotation for 20 rotations, two meshes): the rotation-averaged pattern changes by
-4e-2, 3e-3, 9e-4, 3e-4 after 3, 4, 5, 10 rotations, while the pattern itself oscillates about
-that average (81 % of it in the bed between the small-particle core and the large-particle
-rim, 0.5 < r~ < 0.9; spectral peaks at periods 3.2-3.5 t~) with an RMS amplitude of 3.3 % of
-the segregation at rotation 10, decaying by a factor 0.89 per rotation (mesh-independent:
-0.0232 vs 0.0234 on h = 0.01/0.02 and 0.0075/0.0125). The snapshot-to-snapshot change
-(the earlier measure) samples that oscillation: 0.023 after 10 rotations, below 0.01 only
-after 18.
+layer mixes. Measured on the bidisperse scene (``demos/tumbler_bidisperse.toml``, 18
+rotations; the table is ``steady.png`` of that run):
+
+=========  =====================  ================  ===============
+rotation   change of the average  oscillation RMS   snapshot change
+=========  =====================  ================  ===============
+3          0.040                  0.074             0.071
+4          0.0046                 0.063             0.055
+5          0.0031                 0.056             0.045
+10         0.0015                 0.031             0.023
+18         0.00063                0.013             0.0096
+=========  =====================  ================  ===============
+
+The mean pattern is steady to 0.5 % after 4 rotations; what is left oscillates about it (81 %
+of it in the bed between the small-particle core and the large-particle rim, 0.5 < r~ < 0.9;
+spectral peaks of the segregation intensity at periods 3.2-3.5 t~, not 2 pi) and decays by a
+factor 0.90 per rotation, independently of the mesh (snapshot change after 10 rotations 0.0234
+on h_layer:h_bed = 0.0075:0.0125, 0.0232 on 0.01:0.02): it is the model's slow transient,
+not numerics. The snapshot-to-snapshot change (the earlier criterion) samples that oscillation
+and falls below 0.01 only after 18 rotations, which is why 10 rotations reported no steady
+state.
 
 :class:`SteadyState` therefore measures, for rotation k (t~ in [2 pi (k - 1), 2 pi k]), with
 d = <a~> - a0 (a0 the well-mixed value) and the lumped-mass L2 norm ||f||^2 = sum_j m_j f_j^2:

@@ -14,7 +14,7 @@ from mpi4py import MPI
 
 from femseg import timestepping
 from femseg.config import validate
-from femseg.errors import FemsegError
+from femseg.errors import FemsegError, RunFailed, RunInterrupted
 from femseg.output import OutputDir
 from femseg.scenes import tumbler
 from femseg.species import PicardOptions
@@ -230,10 +230,6 @@ def _final_state(directory):
         return data["C_old"]
 
 
-class _Kill(Exception):
-    pass
-
-
 def test_scene_resume_matches_uninterrupted_run(mpi_tmp_path, monkeypatch):
     comm = MPI.COMM_WORLD
     straight = OutputDir.create(mpi_tmp_path / "straight", comm=comm)
@@ -249,10 +245,10 @@ def test_scene_resume_matches_uninterrupted_run(mpi_tmp_path, monkeypatch):
     def checkpoint_then_die(self):
         original(self)
         if self.checkpoints_written == 2:
-            raise _Kill
+            raise KeyboardInterrupt  # Ctrl-C after the second checkpoint
 
     monkeypatch.setattr(timestepping.TimeStepper, "_checkpoint", checkpoint_then_die)
-    with pytest.raises(_Kill):
+    with pytest.raises(RunInterrupted):
         tumbler.run(_scene_config(), killed, comm=comm, quiet=True)
     monkeypatch.undo()
     resumed = tumbler.run(_scene_config(), OutputDir(killed.path, comm), comm=comm, quiet=True,
@@ -267,7 +263,7 @@ def test_scene_resume_matches_uninterrupted_run(mpi_tmp_path, monkeypatch):
         got = np.loadtxt(killed.path / line, delimiter=",", skiprows=1)
         want = np.loadtxt(straight.path / line, delimiter=",", skiprows=1)
         assert np.abs(got - want).max() < 1e-10
-    with pytest.raises(FemsegError, match="different configuration"):
+    with pytest.raises(FemsegError, match="(another|different) configuration"):
         tumbler.run(_scene_config(line_points=11, rotations=[0.0, 0.3]),
                     OutputDir(killed.path, comm), comm=comm, quiet=True, resume=True)
 
@@ -338,3 +334,23 @@ def test_one_sweep_scene_iterates_its_start_up(mpi_tmp_path):
     limit = tumbler.sum_tolerance(picard_sweeps=1, picard_tol=1e-8, dt=0.02)
     assert summary["checks"]["sum_c"]["limit"] == pytest.approx(limit) == 1e-6 + 20 * 0.02**2
     assert summary["sum_drift"] < limit
+
+
+def test_garbage_ends_as_failed_and_keeps_outputs(mpi_tmp_path):
+    """Issue 14: dt = 1.0 leaves [-1e-3, 1 + 1e-3] (and drifts sum c): the run fails its checks
+    (RunFailed, exit status 3) instead of reporting success, and its outputs are kept."""
+    comm = MPI.COMM_WORLD
+    out = OutputDir.create(mpi_tmp_path / "garbage", comm=comm)
+    config = {"mixture": BIDISPERSE, "numerics": {**COARSE, "dt": 1.0},
+              "run": {"rotations": [0.0, 1.0], "until_steady": False, "line_points": 11},
+              "outputs": {"fields": False}}
+    with pytest.raises(RunFailed) as info:
+        tumbler.run(config, out, comm=comm, quiet=True)
+    assert "bounds" in info.value.checks
+    if comm.rank == 0:
+        summary = json.loads((out.path / "summary.json").read_text())
+        assert summary["status"] == "failed"
+        assert not summary["checks"]["bounds"]["ok"] and summary["checks"]["volume"]["ok"]
+        lo, hi = summary["checks"]["bounds"]["value"]
+        assert lo < -1e-3 or hi > 1 + 1e-3
+        assert (out.path / "maps.png").stat().st_size > 0

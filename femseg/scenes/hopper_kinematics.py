@@ -31,7 +31,6 @@ from __future__ import annotations
 
 import dolfinx_solver  # noqa: F401  (must precede dolfinx)
 
-import json
 import math
 import time
 from collections.abc import Mapping
@@ -40,7 +39,7 @@ from typing import Any
 import numpy as np
 from mpi4py import MPI
 
-from femseg.config import OUTPUTS, Field, Params, Section, register_schema, to_jsonable, validate
+from femseg.config import OUTPUTS, Field, Params, Section, register_schema, validate
 from femseg.errors import FemsegError
 from femseg.kinematics.hopper import (
     BulkKinematics,
@@ -51,7 +50,8 @@ from femseg.kinematics.hopper import (
     solve_bulk_velocity,
 )
 from femseg.meshes.hopper import HopperGeometry, build_hopper_mesh
-from femseg.output import FieldWriter, OutputDir, Summary, new_figure
+from femseg.output import FieldWriter, OutputDir, new_figure
+from femseg.scenes.base import SceneRun
 
 __all__ = ["SCHEMA", "HopperKinematicsCase", "make_case", "paths_figure", "profiles_figure",
            "run", "solve"]
@@ -232,68 +232,61 @@ def run(config: Mapping[str, Any], out: OutputDir, *, comm: MPI.Comm = MPI.COMM_
         out: the run's output directory.
         comm: communicator of the run.
         quiet: print nothing.
-        resume: return the summary of a completed earlier run in ``out`` without recomputing
-            (one solve has no intermediate state worth resuming).
+        resume: return the summary of a completed earlier run in ``out`` with the same inputs
+            without recomputing (one solve has no intermediate state worth resuming).
 
     Returns:
         The summary dictionary (also written to ``summary.json``).
 
     Raises:
-        FemsegError: bad input (naming the key path) or a failed section-flux check.
+        FemsegError: bad input, before the run starts (naming the key path).
+        RunFailed: the section-flux check failed (the outputs are kept).
     """
     p = config if isinstance(config, Params) else validate(config, SCHEMA)
-    previous = None
-    if resume and comm.rank == 0 and out.file("summary.json").is_file():
-        previous = json.loads(out.file("summary.json").read_text())
-    previous = comm.bcast(previous, root=0)
-    if previous is not None and previous.get("status") == "complete":
-        return previous
-
-    start = time.perf_counter()
-    case = make_case(p)
-    g = case.geometry
-    with Summary(out) as summary:
-        summary.set(scene="hopper_kinematics", inputs=to_jsonable(p), units={
-            "inputs": "lengths mm, q_d mm^2/s, beta deg (as given in the scene file)",
+    with SceneRun("hopper_kinematics", p, out, comm=comm, quiet=quiet, resume=resume,
+                  requires=("section_flux",)) as scene:
+        if scene.finished:
+            return scene.data
+        start = time.perf_counter()
+        case = make_case(p)
+        g = case.geometry
+        scene.start(units={
+            "inputs": "lengths mm, q_d mm^2/s, beta deg (input_units)",
             "fields": "SI: mesh m, velocity m/s, shear_rate 1/s, D m^2/s",
-            "csv_and_figures": "m, m/s, s"})
+            "csv_and_figures": "m, m/s, s"},
+            geometry={"H_c_mm": g.H_c / MM, "H_v_mm": g.H_v / MM, "H_mm": g.H / MM},
+            groups={"b_mm": case.b / MM,
+                    "plug_flow_decay_length_mm": plug_flow_decay_length(g.W, case.b) / MM,
+                    "outlet_velocity_m_s": -case.q_d / g.W_o})
         kinematics, t_solve = solve(case, comm=comm)
         bulk = kinematics.bulk
         flux_error = max(abs(bulk.section_flux(z) / bulk.meshed_flux - 1.0)
                          for z in np.linspace(0.0, g.H, FLUX_LINES))
-        limit = 1e-10 if case.cell == "quadrilateral" else 1e-2
         profiles = _profiles(case, bulk)
-        z_top = g.H * (1.0 - 1e-6)
-        paths = [bulk.particle_path(x0, z_top) for x0 in case.path_starts]
-        decay = plug_flow_decay_length(g.W, case.b)
+        paths = [bulk.particle_path(x0, g.H * (1.0 - 1e-6)) for x0 in case.path_starts]
         V = bulk.w.function_space
-        summary.set(
-            geometry={"H_c_mm": g.H_c / MM, "H_v_mm": g.H_v / MM, "H_mm": g.H / MM},
-            groups={"b_mm": case.b / MM, "plug_flow_decay_length_mm": decay / MM,
-                    "outlet_velocity_m_s": -case.q_d / g.W_o},
-            mesh={"cells": bulk.domain.num_cells, "dofs": V.dofmap.index_map.size_global,
-                  "h_mm": case.h / MM, "cell": case.cell, "half": case.half},
-            solve_time_s=t_solve,
-            section_flux={"lines": FLUX_LINES, "max_relative_error": flux_error,
-                          "limit": limit},
-            residence_times=[{"x0_mm": path.x[0] / MM, "z0_mm": path.z[0] / MM,
-                              "time_s": path.residence_time} for path in paths],
-            ranges=_ranges(kinematics),
-        )
-        summary.flush()
-        if flux_error > limit:
-            raise FemsegError("mesh", f"the discharge through {FLUX_LINES} sections deviates "
-                              f"by {flux_error:.2e} relative (limit {limit:g})",
-                              "a finer mesh.h, or mesh.cell = \"quadrilateral\"")
-        _write(out, case, kinematics, profiles, paths, decay, p.outputs)
-        summary.set(run_time_s=time.perf_counter() - start)
+        scene.flush(force=True,
+                    mesh={"cells": bulk.domain.num_cells, "dofs": V.dofmap.index_map.size_global,
+                          "h_mm": case.h / MM, "cell": case.cell, "half": case.half},
+                    solve_time_s=t_solve,
+                    residence_times=[{"x0_mm": path.x[0] / MM, "z0_mm": path.z[0] / MM,
+                                      "time_s": path.residence_time} for path in paths],
+                    ranges=_ranges(kinematics))
+        _write(out, case, kinematics, profiles, paths, p.outputs)
+        limit = 1e-10 if case.cell == "quadrilateral" else 1e-2
+        scene.check("section_flux", value=flux_error, limit=limit,
+                    hint="the discharge is conserved exactly on quadrilaterals "
+                         "(mesh.cell = \"quadrilateral\"); with triangles refine mesh.h")
+        scene.complete(section_flux={"lines": FLUX_LINES, "max_relative_error": flux_error,
+                                     "limit": limit},
+                       run_time_s=time.perf_counter() - start)
     comm.barrier()  # rank 0 writes the files: they are complete on every rank's return
     if not quiet and comm.rank == 0:
         times = ", ".join(f"{path.residence_time:.2f}" for path in paths)
         print(f"hopper_kinematics: H_c = {g.H_c:.4f} m, b = {case.b / MM:.2f} mm, "
-              f"{summary.data['mesh']['dofs']} dofs, solve {t_solve:.2f} s, section-flux error "
+              f"{scene.data['mesh']['dofs']} dofs, solve {t_solve:.2f} s, section-flux error "
               f"{flux_error:.1e}; residence times {times} s")
-    return summary.data
+    return scene.data
 
 
 def _ranges(kinematics: BulkKinematics) -> dict[str, list[float]]:
@@ -310,7 +303,7 @@ def _ranges(kinematics: BulkKinematics) -> dict[str, list[float]]:
 
 def _write(out: OutputDir, case: HopperKinematicsCase, kinematics: BulkKinematics,
            profiles: Mapping[float, tuple[np.ndarray, np.ndarray]], paths: list[ParticlePath],
-           decay: float, outputs: Params) -> None:
+           outputs: Params) -> None:
     bulk, comm = kinematics.bulk, kinematics.bulk.domain.comm
     if outputs.fields:
         with FieldWriter(comm, out.file("fields/velocity.bp"), [bulk.velocity],
@@ -331,5 +324,6 @@ def _write(out: OutputDir, case: HopperKinematicsCase, kinematics: BulkKinematic
                       [[path.x[0], path.z[0], path.residence_time] for path in paths])
     if outputs.figures:
         out.save_figure("fig_G2_profiles.png", profiles_figure(profiles))
+        decay = plug_flow_decay_length(case.geometry.W, case.b)
         out.save_figure("particle_paths.png", paths_figure(case.geometry, paths,
                                                            x_max=case.x_max, decay_length=decay))

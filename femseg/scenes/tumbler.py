@@ -64,13 +64,10 @@ from __future__ import annotations
 
 import dolfinx_solver  # noqa: F401  (must precede dolfinx)
 
-import hashlib
-import json
 import math
 import time
 from collections.abc import Mapping
 from dataclasses import dataclass, replace
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -79,14 +76,19 @@ from dolfinx import fem, geometry
 from mpi4py import MPI
 
 from femseg import groups
-from femseg.config import OUTPUTS, Field, Params, Section, register_schema, to_jsonable, validate
+from femseg.config import OUTPUTS, Field, Params, Section, register_schema, validate
 from femseg.errors import FemsegError, require_choice
 from femseg.forms.transport import TransportTerms
 from femseg.kinematics.tumbler import TUMBLER_EPS_DEFAULT, TumblerFlow, TumblerKinematics
 from femseg.meshes.tumbler import build_tumbler_mesh
-from femseg.output import FieldWriter, OutputDir, Summary, new_figure
-from femseg.progress import Progress
-from femseg.scenes.mixture_input import build_mixture, mixture_section
+from femseg.output import FieldWriter, OutputDir, new_figure
+from femseg.scenes.base import SceneRun
+from femseg.scenes.mixture_input import (
+    build_mixture,
+    mixture_section,
+    segregation_matrix,
+    segregation_section,
+)
 from femseg.scenes.tumbler_output import (
     STEADY_MEASURES,
     SteadyState,
@@ -101,9 +103,8 @@ from femseg.scenes.tumbler_output import (
     rotation_text,
     steady_figure,
 )
-from femseg.segregation import DensitySegregation, SizeSegregation
 from femseg.species import PicardOptions, SpeciesIntegrals, SpeciesSystem
-from femseg.timestepping import CheckpointPolicy, StepControl, TimeStepper
+from femseg.timestepping import StepControl, TimeStepper
 
 __all__ = [
     "SCHEMA",
@@ -138,12 +139,7 @@ SCHEMA = Section(
     ),
     mixture_section(distribution="uniform", a_max=1.5, d_alpha=0.05, d=2.0, discrete=True,
                     doc="initially well-mixed mixture"),
-    Section(
-        "segregation",
-        Field("B", float, default=0.26, lo=0.0, lo_open=True, doc="eq. 3.3"),
-        Field("C_D", float, default=0.081, lo=0.0, lo_open=True, doc="eq. 3.12"),
-        Field("enabled", bool, default=True, doc="false: pure advection-diffusion"),
-    ),
+    segregation_section(allow_extrapolation=True),
     Section(
         "diffusion",
         Field("D", float, required=False, units="mm^2/s", lo=0.0,
@@ -259,15 +255,8 @@ def build_model(config: Mapping[str, Any]) -> TumblerModel:
     mix = build_mixture(m)
     if mix.n < 2:
         raise FemsegError("mixture", "a single species does not segregate", "two or more species")
-    if m.property == "size":
-        S = SizeSegregation(B=s.B).matrix(mix.values, allow_extrapolation=True, field="mixture")
-        d_bar = mix.mean()
-    else:
-        S = DensitySegregation(d=m.d, C_D=s.C_D).matrix(mix.values, allow_extrapolation=True,
-                                                        field="mixture")
-        d_bar = m.d
-    if not s.enabled:
-        S = np.zeros_like(S)
+    S = segregation_matrix(s, mix.values, property=m.property, d=m.d)
+    d_bar = mix.mean() if m.property == "size" else m.d
     gamma = kin.mean_shear_rate(omega=tb.omega)
     D = groups.diffusion_from_shear(gamma, d_bar, C_D=d.C) if d.D is None else d.D
     D_tilde = D / (tb.omega * R**2)
@@ -454,9 +443,11 @@ def sum_tolerance(*, picard_sweeps: int, picard_tol: float, dt: float) -> float:
     return min(1e-2, 1e-6 + 20.0 * dt**2)
 
 
-def _config_hash(p: Params) -> str:
-    relevant = {k: v for k, v in to_jsonable(p).items() if k not in ("outputs", "data")}
-    return hashlib.sha256(json.dumps(relevant, sort_keys=True).encode()).hexdigest()[:16]
+def estimated_dofs(*, eps: float, h_layer: float, h_bed: float) -> int:
+    """P1 dofs of the tumbler mesh before it is built: about 1.15 area / h^2 per region
+    (triangles of area sqrt(3) h^2 / 4, half as many vertices), for the resource guard."""
+    layer = 0.5 * math.pi * eps
+    return int(1.15 * (layer / h_layer**2 + (0.5 * math.pi - layer) / h_bed**2)) + 1
 
 
 class _Extremes:
@@ -509,11 +500,33 @@ def run(config: Mapping[str, Any], out: OutputDir, *, comm: MPI.Comm, quiet: boo
 
     Returns:
         The summary dictionary (also written to ``summary.json``).
+
+    Raises:
+        FemsegError: bad input, before the run starts (naming the key path).
+        RunFailed: a check failed (the outputs are kept) or the run itself failed.
     """
     p = config if isinstance(config, Params) else validate(config, SCHEMA)
+    with SceneRun("tumbler", p, out, comm=comm, quiet=quiet, resume=resume,
+                  hash_exclude=("outputs", "data"),
+                  requires=("bounds", "sum_c", "volume")) as scene:
+        if scene.finished:
+            return scene.data
+        _rotate(p, out, scene)
+    return scene.data
+
+
+def _rotate(p: Params, out: OutputDir, scene: SceneRun) -> None:
+    """The body of :func:`run` inside its :class:`~femseg.scenes.base.SceneRun`."""
+    comm = scene.comm
     start = time.perf_counter()
     model = build_model(p)
     nm, rn, outputs = p.numerics, p.run, p.outputs
+    requested, full_turns, rotations, t_end = _schedule(rn)
+    last = requested[-1] if requested else 0.0
+    scene.guard_resources(n_species=model.n, n_steps=math.ceil(t_end / nm.dt),
+                          n_dofs=estimated_dofs(eps=model.kinematics.eps, h_layer=nm.h_layer,
+                                                h_bed=max(nm.h_bed, nm.h_layer)),
+                          field="numerics.h_layer")
     problem = TumblerProblem(
         model, h_layer=nm.h_layer, h_bed=nm.h_bed, scheme=nm.scheme, dt=nm.dt, supg=nm.supg,
         supg_tau=nm.supg_tau, assembly=nm.assembly,
@@ -527,8 +540,13 @@ def run(config: Mapping[str, Any], out: OutputDir, *, comm: MPI.Comm, quiet: boo
     a0 = float(model.fractions @ model.a)
     r_layer = layer_bottom_on_line(model.kinematics.eps)
     label = property_label(model.quantity)
-    requested, full_turns, rotations, t_end = _schedule(rn)
-    last = requested[-1] if requested else 0.0
+    if p.diffusion.D is None:
+        scene.applied_default("diffusion.D", model.groups["D_mm2_s"], how="eq. 5.5")
+    scene.start(groups=model.groups,
+                species={"n": model.n, "a": model.a, "fractions": model.fractions},
+                mesh={"cells": problem.cells, "dofs_per_species": problem.dofs,
+                      "dofs_total": problem.dofs * model.n, "h_layer": nm.h_layer,
+                      "h_bed": problem.h_bed})
 
     configured = system.picard
     iterated = replace(configured, sweeps=None)
@@ -543,14 +561,6 @@ def run(config: Mapping[str, Any], out: OutputDir, *, comm: MPI.Comm, quiet: boo
     profiles: dict[float, tuple[np.ndarray, np.ndarray]] = {}
     panels: dict[float, np.ndarray] = {}
     rmsds: list[dict[str, float]] = []
-    summary = Summary(out)
-    summary.set(scene="tumbler", inputs=to_jsonable(p), groups=model.groups,
-                species={"n": model.n, "a": model.a, "fractions": model.fractions},
-                mesh={"cells": problem.cells, "dofs_per_species": problem.dofs,
-                      "dofs_total": problem.dofs * model.n, "h_layer": nm.h_layer,
-                      "h_bed": problem.h_bed},
-                resumed=False)
-    summary.flush()
 
     def write_map(name: str, items: list[tuple[str, np.ndarray]]) -> None:
         gathered = [gather_nodal(V, values) for _, values in items]
@@ -593,8 +603,7 @@ def run(config: Mapping[str, Any], out: OutputDir, *, comm: MPI.Comm, quiet: boo
         if rotation in full_turns:
             steady.end_rotation(rotation, mean)
             stop = rn.until_steady and steady.steady_rotation is not None and rotation >= last
-        summary.set(progress={"rotation": rotation, **stepper.counters})
-        summary.flush()
+        scene.flush(progress={"rotation": rotation, **stepper.counters})
         bar.update(rotation=f"{rotation:g}")
         return stop
 
@@ -618,68 +627,52 @@ def run(config: Mapping[str, Any], out: OutputDir, *, comm: MPI.Comm, quiet: boo
 
     control = StepControl(scheme=nm.scheme, dt=nm.dt, adaptive=nm.adaptive, tol=nm.tol,
                           norm=nm.error_norm)
-    policy = CheckpointPolicy(directory=Path(out.file("checkpoint")), every=rn.checkpoint_every,
-                              config_hash=_config_hash(p))
-    stepper = TimeStepper(system, control, checkpoint=policy, state_getter=get_state,
-                          state_setter=set_state)
-    try:
-        with Progress(len(rotations), comm=comm, enabled=False if quiet else None,
-                      label="tumbler") as bar:
-            stats = stepper.run(t_end, outputs=[TWO_PI * r for r in rotations],
-                                on_output=on_output, on_step=on_step, resume=resume)
-        mass = problem.integrals.mass(system.C_old)
-        relative = np.abs(mass - mass0) / np.abs(mass0)
-        ranges = extremes.reduced()
-        t_rot = stats["t"] / TWO_PI
-        if outputs.figures:
-            final = problem.mean_property(system.C_old).x.array.copy()
-            items = [(_title(label, r), v) for r, v in sorted(panels.items())]
-            if t_rot not in panels:
-                items.append((_title(label, t_rot) + " (final)", final))
-            write_map("maps.png", items)
-            finals = [(_title(label, t_rot) + " (final)", final)]
-            if steady.rotations:
-                k = steady.rotations[-1]["rotation"]
-                finals.append((f"{label} averaged over rotation {k:g}", steady.mean))
-            write_map("maps/final.png", finals)
-            if profiles:
-                out.save_figure("profiles.png", profile_figure(
-                    dict(sorted(profiles.items())), r_layer=r_layer, data=p.data, label=label))
-            if steady.rotations:
-                out.save_figure("steady.png", steady_figure(
-                    steady.rotations, tol=rn.steady_tol, measure=rn.steady_measure,
-                    steady_rotation=steady.steady_rotation))
-        sum_tol = sum_tolerance(picard_sweeps=nm.picard_sweeps, picard_tol=nm.picard_tol,
-                                dt=stats["dt_used_max"] if stats["steps"] else nm.dt)
-        checks = {
-            "bounds": {"value": [ranges["c_min"], ranges["c_max"]], "limit": [-1e-3, 1 + 1e-3],
-                       "ok": -1e-3 <= ranges["c_min"] and ranges["c_max"] <= 1 + 1e-3},
-            "sum_c": {"value": ranges["sum_drift"], "limit": sum_tol,
-                      "ok": ranges["sum_drift"] <= sum_tol},
-            "volume": {"value": float(relative.max()), "limit": MASS_TOL,
-                       "ok": float(relative.max()) <= MASS_TOL},
-        }
-        summary.data.pop("progress", None)
-        summary.set(
-            resumed=stats["resumed_from"] is not None,
-            run_time_s=time.perf_counter() - start,
-            time={"t_end": stats["t"], "rotations": t_rot},
-            solver={"scheme": nm.scheme, "adaptive": nm.adaptive, "dt": nm.dt, **stats},
-            conservation={"relative_mass_error": relative, "worst": float(relative.max())},
-            concentration={"min": ranges["c_min"], "max": ranges["c_max"]},
-            sum_drift=ranges["sum_drift"],
-            steady=steady.summary(),
-            profiles_rotations=[f"{r:g}" for r in sorted(profiles)],
-            rmsd=rmsds,
-            layer_bottom_on_line=r_layer,
-            checks=checks,
-        )
-        failed = [name for name, c in checks.items() if not c["ok"]]
-        if failed:
-            raise FemsegError("run", f"failed checks: {', '.join(failed)}",
-                              "; ".join(f"{n} <= {checks[n]['limit']}" for n in failed))
-        summary.complete()
-    except BaseException as err:
-        summary.fail(err)
-        raise
-    return summary.data
+    stepper = TimeStepper(system, control,
+                          checkpoint=scene.checkpoint_policy(every=rn.checkpoint_every),
+                          state_getter=get_state, state_setter=set_state)
+    with scene.progress(len(rotations), label="tumbler") as bar:
+        stats = stepper.run(t_end, outputs=[TWO_PI * r for r in rotations],
+                            on_output=on_output, on_step=on_step, resume=scene.resume)
+    mass = problem.integrals.mass(system.C_old)
+    relative = np.abs(mass - mass0) / np.abs(mass0)
+    ranges = extremes.reduced()
+    t_rot = stats["t"] / TWO_PI
+    if outputs.figures:
+        final = problem.mean_property(system.C_old).x.array.copy()
+        items = [(_title(label, r), v) for r, v in sorted(panels.items())]
+        if t_rot not in panels:
+            items.append((_title(label, t_rot) + " (final)", final))
+        write_map("maps.png", items)
+        finals = [(_title(label, t_rot) + " (final)", final)]
+        if steady.rotations:
+            finals.append((f"{label} averaged over rotation {steady.rotations[-1]['rotation']:g}",
+                           steady.mean))
+        write_map("maps/final.png", finals)
+        if profiles:
+            out.save_figure("profiles.png", profile_figure(
+                dict(sorted(profiles.items())), r_layer=r_layer, data=p.data, label=label))
+        if steady.rotations:
+            out.save_figure("steady.png", steady_figure(
+                steady.rotations, tol=rn.steady_tol, measure=rn.steady_measure,
+                steady_rotation=steady.steady_rotation))
+    scene.check_bounds(ranges["c_min"], ranges["c_max"],
+                       hint="refine numerics.h_layer / numerics.h_bed or reduce numerics.dt")
+    scene.check_sum(ranges["sum_drift"], tol=sum_tolerance(
+        picard_sweeps=nm.picard_sweeps, picard_tol=nm.picard_tol,
+        dt=stats["dt_used_max"] if stats["steps"] else nm.dt),
+        hint="reduce numerics.dt, or iterate Picard (numerics.picard_sweeps = 0)")
+    scene.check("volume", value=float(relative.max()), limit=MASS_TOL,
+                hint="a species' volume changed in the closed tumbler: report this as a bug")
+    scene.complete(
+        resumed=stats["resumed_from"] is not None,
+        run_time_s=time.perf_counter() - start,
+        time={"t_end": stats["t"], "rotations": t_rot},
+        solver={"scheme": nm.scheme, "adaptive": nm.adaptive, "dt": nm.dt, **stats},
+        conservation={"relative_mass_error": relative, "worst": float(relative.max())},
+        concentration={"min": ranges["c_min"], "max": ranges["c_max"]},
+        sum_drift=ranges["sum_drift"],
+        steady=steady.summary(),
+        profiles_rotations=[f"{r:g}" for r in sorted(profiles)],
+        rmsd=rmsds,
+        layer_bottom_on_line=r_layer,
+    )

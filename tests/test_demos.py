@@ -26,12 +26,7 @@ SCENE_FILES = sorted(DEMOS.glob("*.toml"))
 SCRIPTS = sorted(DEMOS.glob("*.py"))
 TIMEOUT_S = 600
 
-KNOWN_FAILURES = {
-    "hopper_kinematics.toml": "owner Tumbler: no top-level scene = \"hopper_kinematics\" and no "
-                              "femseg.scenes.hopper_kinematics scene module (issue 14 item 7)",
-    "tumbler.py": "owner Tumbler: asserts sum-c drift < 1e-6, but one Picard sweep per step "
-                  "drifts O(dt^2) by design (issue 14 item 7)",
-}
+KNOWN_FAILURES: dict[str, str] = {}
 HEAVY = {"chute_arrays.py", "chute_profiles.py", "heap_polydisperse.py", "hopper_kinematics.py"}
 """Scripts that take more than ~30 s with CI=1 on two shared cores (measured 2026-12-15)."""
 

@@ -154,3 +154,13 @@ def test_bulk_kinematics_provider_on_another_moving_domain(comm):
     check()
     assert kin.diffusivity.function_space.mesh is other.mesh
     assert np.all(kin.diffusivity.x.array >= 0.0)
+
+
+def test_resource_guard_refuses_a_tiny_mesh_before_meshing(mpi_tmp_path):
+    """h = 1 um would need ~1e11 dofs: refused naming mesh.h (bad input), nothing written."""
+    from femseg.output import OutputDir
+
+    out = OutputDir.create(mpi_tmp_path / "tiny", comm=MPI.COMM_WORLD)
+    with pytest.raises(FemsegError) as err:
+        scene.run({"mesh": {"h": "1 um"}}, out, comm=MPI.COMM_WORLD, quiet=True)
+    assert err.value.field == "mesh.h" and "memory" in str(err.value)

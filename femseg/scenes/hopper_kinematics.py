@@ -37,6 +37,7 @@ from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
+from matplotlib.figure import Figure
 from mpi4py import MPI
 
 from femseg.config import OUTPUTS, Field, Params, Section, register_schema, validate
@@ -188,7 +189,7 @@ def _profiles(case: HopperKinematicsCase, bulk: BulkVelocity,
     return out
 
 
-def profiles_figure(profiles: Mapping[float, tuple[np.ndarray, np.ndarray]]):
+def profiles_figure(profiles: Mapping[float, tuple[np.ndarray, np.ndarray]]) -> Figure:
     """Fig. G.2: (a) u and (b) w across the width at the requested heights."""
     fig = new_figure(figsize=(9.0, 3.6))
     ax_u, ax_w = fig.subplots(1, 2)
@@ -204,7 +205,7 @@ def profiles_figure(profiles: Mapping[float, tuple[np.ndarray, np.ndarray]]):
 
 
 def paths_figure(geometry: HopperGeometry, paths: list[ParticlePath], *, x_max: float,
-                 decay_length: float):
+                 decay_length: float) -> Figure:
     """Particle paths in the hopper; each labelled in a legend below the axes (no overlaps)."""
     fig = new_figure(figsize=(4.2, 7.0))
     ax = fig.add_subplot()
@@ -250,6 +251,8 @@ def run(config: Mapping[str, Any], out: OutputDir, *, comm: MPI.Comm = MPI.COMM_
         start = time.perf_counter()
         case = make_case(p)
         g = case.geometry
+        area = (g.W * g.H_v + 0.5 * (g.W + g.W_o) * g.H_c) * (0.5 if case.half else 1.0)
+        scene.guard_resources(n_species=1, n_dofs=int(area / case.h**2) + 1, field="mesh.h")
         scene.start(units={
             "inputs": "lengths mm, q_d mm^2/s, beta deg (input_units)",
             "fields": "SI: mesh m, velocity m/s, shear_rate 1/s, D m^2/s",

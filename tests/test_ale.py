@@ -30,7 +30,7 @@ from mpi4py import MPI
 from femseg.ale import AleGeometry
 from femseg.errors import FemsegError
 from femseg.forms.transport import SpeciesData, TransportTerms, species_step_form
-from femseg.meshes.square import FACET_MARKERS
+from femseg.domain import rectangle_domain
 from femseg.species import PicardOptions, SpeciesSystem
 
 NORMAL = ufl.as_vector([0.0, 1.0])
@@ -166,16 +166,9 @@ def translated_blob(n: int, dt: float, *, lagrangian: bool):
     Eulerian: fixed mesh on [0, 2] x [0, 1], inflow (c_in = (0, 1)) on the left, outflow on the
     right. Lagrangian: the same mesh translated with u (u_m = u), no declared boundaries.
     """
-    msh = dmesh.create_rectangle(MPI.COMM_WORLD, [[0.0, 0.0], [2.0, 1.0]], [2 * n, n])
-    fdim = msh.topology.dim - 1
-    msh.topology.create_connectivity(fdim, msh.topology.dim)
-    sides = {"left": lambda x: np.isclose(x[0], 0.0), "right": lambda x: np.isclose(x[0], 2.0)}
-    facets = [dmesh.locate_entities_boundary(msh, fdim, f) for f in sides.values()]
-    values = [np.full(f.size, FACET_MARKERS[k], np.int32)
-              for f, k in zip(facets, sides, strict=True)]
-    order = np.argsort(np.concatenate(facets))
-    tags = dmesh.meshtags(msh, fdim, np.concatenate(facets)[order], np.concatenate(values)[order])
-    left, right = FACET_MARKERS["left"], FACET_MARKERS["right"]
+    domain = rectangle_domain(MPI.COMM_WORLD, [[0.0, 0.0], [2.0, 1.0]], [2 * n, n])
+    msh, tags = domain.mesh, domain.facet_tags
+    left, right = domain.boundaries["left"], domain.boundaries["right"]
     ale = AleGeometry(msh) if lagrangian else None
     terms = TransportTerms(
         velocity=ufl.as_vector([1.0, 0.0]), shear_rate=1.0, normal=NORMAL,

@@ -23,7 +23,7 @@ import ufl
 from dolfinx import fem
 
 from femseg.forms.transport import TransportTerms
-from femseg.meshes.square import FACET_MARKERS, build_rectangle_mesh
+from femseg.meshes.square import build_rectangle_mesh
 from femseg.species import PicardOptions, SpeciesIntegrals, SpeciesSystem
 
 S = 0.3 * np.array([[0.0, -1.0, -2.0], [1.0, 0.0, -1.0], [2.0, 1.0, 0.0]])
@@ -44,7 +44,7 @@ def test_species_budget(scheme, supg):
     msh = rect.mesh
     X = ufl.SpatialCoordinate(msh)
     ds = ufl.Measure("ds", domain=msh, subdomain_data=rect.facet_tags)
-    inflow, outflow = (FACET_MARKERS["left"],), (FACET_MARKERS["right"],)
+    inflow, outflow = rect.boundary_ids("left"), rect.boundary_ids("right")
     terms = TransportTerms(
         velocity=ufl.as_vector([4.0 * X[1] * (1.0 - X[1]), 0.0]), shear_rate=1.0 + X[1],
         normal=ufl.as_vector([0.0, 1.0]), diffusivity=fem.Constant(msh, 0.03),

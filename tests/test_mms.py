@@ -99,7 +99,7 @@ def mms_errors(degree: int, refinements: int) -> tuple[float, np.ndarray, int, f
             op=MPI.SUM))
         for i, ci in enumerate(exact)
     ])
-    return rect.h, errors, iterations, system.sum_drift()
+    return rect.attrs["h"], errors, iterations, system.sum_drift()
 
 
 def test_mms_p1_rate():

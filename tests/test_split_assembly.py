@@ -18,7 +18,7 @@ from mpi4py import MPI
 
 from femseg.errors import FemsegError
 from femseg.forms.transport import TransportTerms
-from femseg.meshes.square import FACET_MARKERS, build_rectangle_mesh
+from femseg.meshes.square import build_rectangle_mesh
 from femseg.species import PicardOptions, SpeciesSystem
 
 S = 0.3 * np.array([[0.0, -1.0, -2.0], [1.0, 0.0, -1.0], [2.0, 1.0, 0.0]])
@@ -33,7 +33,7 @@ def _terms(supg: str):
         normal=ufl.as_vector([0.0, 1.0]), diffusivity=fem.Constant(msh, 0.02),
         layer_indicator=ufl.conditional(ufl.gt(X[1], 0.4), 1.0, 0.0), dx=ufl.dx(domain=msh),
         ds=ufl.Measure("ds", domain=msh, subdomain_data=rect.facet_tags),
-        inflow=(FACET_MARKERS["left"],), outflow=(FACET_MARKERS["right"],), supg=supg,
+        inflow=rect.boundary_ids("left"), outflow=rect.boundary_ids("right"), supg=supg,
     )
     return msh, terms
 

@@ -456,14 +456,16 @@ class _Extremes:
     def __init__(self, system: SpeciesSystem) -> None:
         self.system = system
         self.lo, self.hi, self.drift = math.inf, -math.inf, 0.0
-        self.see(system.C_old)
+        self.see(system.C_old, system.C_old.sum(axis=1))
 
-    def see(self, C: np.ndarray) -> None:
-        own = C[: self.system.n_owned]
-        if own.size:
+    def see(self, C: np.ndarray, total: np.ndarray) -> None:
+        """Take the state ``C`` with row sums ``total`` into account (no communication)."""
+        n = self.system.n_owned
+        if n:
+            own = C[:n]
             self.lo = min(self.lo, float(own.min()))
             self.hi = max(self.hi, float(own.max()))
-            self.drift = max(self.drift, float(np.abs(own.sum(axis=1) - 1.0).max()))
+            self.drift = max(self.drift, float(np.abs(total[:n] - 1.0).max()))
 
     def reduced(self) -> dict[str, float]:
         """``{"c_min", "c_max", "sum_drift"}`` over all ranks (collective)."""
@@ -571,10 +573,12 @@ def _rotate(p: Params, out: OutputDir, scene: SceneRun) -> None:
                              eps=model.kinematics.eps, limits=problem.limits, label=label)
         out.save_figure(name, fig)
 
-    def on_step(stepper: TimeStepper) -> None:
+    def on_step(stepper: TimeStepper) -> None:  # local work only (~1 % of a step)
         start_up(stepper.t)
-        extremes.see(system.C_old)
-        steady.step(stepper.t, problem.mean_property(system.C_old).x.array)
+        C = system.C_old
+        total = C.sum(axis=1)
+        extremes.see(C, total)
+        steady.step(stepper.t, (C @ model.a) / total)
 
     def on_output(k: int, t: float, stepper: TimeStepper) -> bool:
         rotation = rotations[k]

@@ -14,7 +14,7 @@ from mpi4py import MPI
 
 from femseg import timestepping
 from femseg.config import validate
-from femseg.errors import FemsegError
+from femseg.errors import FemsegError, RunFailed, RunInterrupted
 from femseg.output import OutputDir
 from femseg.scenes import tumbler
 from femseg.species import PicardOptions
@@ -181,12 +181,40 @@ def test_bad_inputs_name_the_field(sections, field, mpi_tmp_path):
     assert info.value.field == field
 
 
-def test_density_mixture_heavy_particles_sink():
-    model = _model(mixture={"property": "density", "distribution": "discrete",
-                            "values": [1.0, 2.0], "rho0": "2500 kg/m^3"})
-    # w_p,i = gamma sum_j S_ij c_j is upward-positive: the light species 0 rises
-    assert model.segregation[0, 1] > 0.0
-    assert model.a.tolist() == [1.0, 2.0]
+def _layer_centroids(problem):
+    """z~ of each species' centre of volume inside the flowing layer."""
+    comm, system = problem.comm, problem.system
+    chi, z = problem.flow.layer_indicator, ufl.SpatialCoordinate(problem.mesh)[1]
+    c = fem.Function(problem.V)
+    out = []
+    for i in range(system.n):
+        c.x.array[:] = system.C_old[:, i]
+        num = comm.allreduce(fem.assemble_scalar(fem.form(chi * c * z * ufl.dx)), op=MPI.SUM)
+        den = comm.allreduce(fem.assemble_scalar(fem.form(chi * c * ufl.dx)), op=MPI.SUM)
+        out.append(num / den)
+    return out
+
+
+@pytest.mark.parametrize(("mixture", "rising"), [
+    ({"property": "density", "distribution": "discrete", "values": [1.0, 2.0],
+      "rho0": "2500 kg/m^3"}, 0),  # the light species rises, the heavy one sinks (eq. 3.12)
+    ({"distribution": "discrete", "values": [0.5, 1.0]}, 1),  # the large species rises (eq. 3.3)
+])
+def test_segregation_direction_in_the_layer(mixture, rising):
+    """From a well-mixed start the rising species' centre of volume in the layer moves up and
+    the other's down (measured after t~ = 0.5: 0.0078 apart for density, 0.0135 for size, about
+    the mixed centroid -4 eps/(3 pi)). A sign error in S, in its scaling or in n_hat fails."""
+    model = _model(mixture=mixture)
+    if mixture.get("property") == "density":
+        assert model.segregation[0, 1] > 0.0  # w_p is upward-positive: the light species 0 rises
+        assert model.a.tolist() == [1.0, 2.0]
+    problem = _problem(model)
+    problem.system.set_state(problem.well_mixed())
+    TimeStepper(problem.system, StepControl(scheme="cn", dt=0.05)).run(0.5)
+    z_up, z_down = (_layer_centroids(problem)[k] for k in (rising, 1 - rising))
+    mixed = -4.0 * model.kinematics.eps / (3.0 * math.pi)
+    assert z_up - z_down > 0.003
+    assert z_down < mixed < z_up
 
 
 def _scene_config(**run):
@@ -200,10 +228,6 @@ def _scene_config(**run):
 def _final_state(directory):
     with np.load(sorted((directory / "checkpoint").glob("step_*.npz"))[-1]) as data:
         return data["C_old"]
-
-
-class _Kill(Exception):
-    pass
 
 
 def test_scene_resume_matches_uninterrupted_run(mpi_tmp_path, monkeypatch):
@@ -221,10 +245,10 @@ def test_scene_resume_matches_uninterrupted_run(mpi_tmp_path, monkeypatch):
     def checkpoint_then_die(self):
         original(self)
         if self.checkpoints_written == 2:
-            raise _Kill
+            raise KeyboardInterrupt  # Ctrl-C after the second checkpoint
 
     monkeypatch.setattr(timestepping.TimeStepper, "_checkpoint", checkpoint_then_die)
-    with pytest.raises(_Kill):
+    with pytest.raises(RunInterrupted):
         tumbler.run(_scene_config(), killed, comm=comm, quiet=True)
     monkeypatch.undo()
     resumed = tumbler.run(_scene_config(), OutputDir(killed.path, comm), comm=comm, quiet=True,
@@ -239,26 +263,30 @@ def test_scene_resume_matches_uninterrupted_run(mpi_tmp_path, monkeypatch):
         got = np.loadtxt(killed.path / line, delimiter=",", skiprows=1)
         want = np.loadtxt(straight.path / line, delimiter=",", skiprows=1)
         assert np.abs(got - want).max() < 1e-10
-    with pytest.raises(FemsegError, match="different configuration"):
+    with pytest.raises(FemsegError, match="(another|different) configuration"):
         tumbler.run(_scene_config(line_points=11, rotations=[0.0, 0.3]),
                     OutputDir(killed.path, comm), comm=comm, quiet=True, resume=True)
 
 
-def test_steady_state_is_detected(mpi_tmp_path):
+@pytest.mark.parametrize("measure", ["mean", "snapshot"])
+def test_steady_state_is_detected(mpi_tmp_path, measure):
+    """A diffusive bidisperse case (D = 10 mm^2/s: c stays in [0.14, 0.86] on the coarse mesh)
+    becomes steady within 6 rotations by either measure; the run stops there."""
     comm = MPI.COMM_WORLD
     out = OutputDir.create(mpi_tmp_path / "steady", comm=comm)
     config = _scene_config(rotations=[0.0, 1.0], until_steady=True, max_rotations=6,
-                           steady_tol=0.05, checkpoint_every=1000)
+                           steady_tol=0.05, checkpoint_every=1000, steady_measure=measure)
     config["numerics"]["dt"] = 0.2
+    config["diffusion"] = {"D": 10.0}
     summary = tumbler.run(config, out, comm=comm, quiet=True)
-    changes = [c["relative_change"] for c in summary["steady"]["changes"]]
+    key = {"mean": "change", "snapshot": "snapshot"}[measure]
+    changes = [c[key] for c in summary["steady"]["rotations"]]
     assert summary["steady"]["detected"]
     assert changes[-1] < 0.05 <= changes[0]
     assert summary["time"]["rotations"] == pytest.approx(summary["steady"]["rotation"])
     if comm.rank == 0:
         on_disk = json.loads((out.path / "summary.json").read_text())
         assert on_disk["status"] == "complete"
-
 
 
 def test_adaptive_step_grows_with_step_independent_tau(mpi_tmp_path):
@@ -279,3 +307,50 @@ def test_adaptive_step_grows_with_step_independent_tau(mpi_tmp_path):
     assert solver["steps"] < 60
     assert solver["error_max"] <= cfg["numerics"]["tol"]
     assert np.isclose(solver["t"], 0.5 * math.pi)
+
+
+def test_one_sweep_scene_iterates_its_start_up(mpi_tmp_path):
+    """From the well-mixed start w_p switches on at t = 0: one linearly implicit sweep per step
+    drifts sum c by 3.3e-3 in the first steps here (h 0.025:0.05, dt 0.02); the scene iterates
+    the steps before t~ = STARTUP and drifts 8.7e-4, within its stated 20 dt^2 tolerance."""
+    comm = MPI.COMM_WORLD
+    mix = {"distribution": "discrete", "values": [0.5, 1.0]}
+    numerics = {"h_layer": 0.025, "h_bed": 0.05, "dt": 0.02}
+    problem = tumbler.TumblerProblem(_model(mixture=mix), **numerics,
+                                     picard=PicardOptions(sweeps=1))
+    system = problem.system
+    system.set_state(problem.well_mixed())
+    drift = []
+    TimeStepper(system, StepControl(scheme="cn", dt=0.02)).run(
+        0.3, on_step=lambda stepper: drift.append(system.sum_drift(system.C_old)))
+    config = {"mixture": mix, "numerics": {**numerics, "picard_sweeps": 1},
+              "run": {"rotations": [0.0, 0.3 / (2 * math.pi)], "until_steady": False,
+                      "line_points": 5},
+              "outputs": {"fields": False, "figures": False, "profiles": False}}
+    summary = tumbler.run(config, OutputDir.create(mpi_tmp_path / "s", comm=comm), comm=comm,
+                          quiet=True)
+    assert summary["solver"]["picard"] > summary["solver"]["steps"]  # the start-up iterated
+    assert summary["sum_drift"] < 0.4 * max(drift)
+    limit = tumbler.sum_tolerance(picard_sweeps=1, picard_tol=1e-8, dt=0.02)
+    assert summary["checks"]["sum_c"]["limit"] == pytest.approx(limit) == 1e-6 + 20 * 0.02**2
+    assert summary["sum_drift"] < limit
+
+
+def test_garbage_ends_as_failed_and_keeps_outputs(mpi_tmp_path):
+    """Issue 14: dt = 1.0 leaves [-1e-3, 1 + 1e-3] (and drifts sum c): the run fails its checks
+    (RunFailed, exit status 3) instead of reporting success, and its outputs are kept."""
+    comm = MPI.COMM_WORLD
+    out = OutputDir.create(mpi_tmp_path / "garbage", comm=comm)
+    config = {"mixture": BIDISPERSE, "numerics": {**COARSE, "dt": 1.0},
+              "run": {"rotations": [0.0, 1.0], "until_steady": False, "line_points": 11},
+              "outputs": {"fields": False}}
+    with pytest.raises(RunFailed) as info:
+        tumbler.run(config, out, comm=comm, quiet=True)
+    assert "bounds" in info.value.checks
+    if comm.rank == 0:
+        summary = json.loads((out.path / "summary.json").read_text())
+        assert summary["status"] == "failed"
+        assert not summary["checks"]["bounds"]["ok"] and summary["checks"]["volume"]["ok"]
+        lo, hi = summary["checks"]["bounds"]["value"]
+        assert lo < -1e-3 or hi > 1 + 1e-3
+        assert (out.path / "maps.png").stat().st_size > 0

@@ -24,7 +24,7 @@ Two mechanisms keep communicators alive, both measured on 2 ranks (``tests/test_
    duplicate of that communicator once the mesh is gone: one or two communicators per mesh
    (measured), for good
    (``PETSc.garbage_cleanup(MPI.COMM_WORLD)`` does not reach it). Destroy such objects explicitly
-   (femseg's solvers do, :func:`femseg.linear.destroy_petsc_objects`), or call
+   (femseg's solvers do, collectively: :mod:`femseg.release`), or call
    :func:`petsc_garbage_cleanup` with the mesh communicator before the mesh is dropped.
 """
 
@@ -143,6 +143,9 @@ def petsc_garbage_cleanup(*comms: MPI.Comm) -> None:
     from mpi4py import MPI
     from petsc4py import PETSc
 
+    from femseg.release import release_pending
+
     gc.collect()
     for comm in (*comms, MPI.COMM_WORLD):
+        release_pending(comm)
         PETSc.garbage_cleanup(comm)

@@ -22,7 +22,6 @@ from __future__ import annotations
 import dolfinx_solver  # noqa: F401  (must precede dolfinx / petsc4py)
 
 import itertools
-import weakref
 
 import ufl
 from dolfinx import fem
@@ -31,6 +30,7 @@ from petsc4py import PETSc
 
 from femseg.communicators import patch_singledispatchmethod_cache
 from femseg.errors import FemsegError
+from femseg.release import release_when_dropped
 
 patch_singledispatchmethod_cache()
 
@@ -110,12 +110,10 @@ class LinearSolver:
         if precondition_with_base and self.A_base is not None and krylov:
             self.ksp.setOperators(self.A, self.A_base)
         self.iterations = 0
-        # Destroy the PETSc objects explicitly when the solver is dropped: left to petsc4py, a
-        # parallel object goes to a deferred-destruction list on the mesh's communicator that
-        # nothing empties once the mesh is gone, pinning one MPI communicator per mesh
-        # (femseg.communicators, mechanism 2).
-        self._finalizer = weakref.finalize(self, destroy_petsc_objects, self.ksp, self.A, self.b,
-                                           self.A_base)
+        # Freed with the solver (collectively, femseg.release): left to petsc4py, a parallel object
+        # goes to a deferred-destruction list on the mesh's communicator that nothing empties once
+        # the mesh is gone, pinning one MPI communicator per mesh (femseg.communicators).
+        self._release = release_when_dropped(self, comm, self.ksp, self.A, self.b, self.A_base)
 
     def assemble_matrix(self) -> None:
         """Re-assemble the operator (call when coefficients in ``a`` changed)."""
@@ -187,15 +185,6 @@ class LinearSolver:
         return self.iterations
 
     def destroy(self) -> None:
-        """Free the PETSc objects (also done automatically when the solver is dropped)."""
-        self._finalizer()
+        """Free the PETSc objects now (collective; also done when the solver is dropped)."""
+        self._release.now()
 
-
-def destroy_petsc_objects(*objects) -> None:
-    """Destroy PETSc objects; a list argument is emptied, ``None`` entries are skipped."""
-    for obj in objects:
-        if isinstance(obj, list):
-            while obj:
-                obj.pop().destroy()
-        elif obj is not None:
-            obj.destroy()

@@ -67,7 +67,7 @@ from petsc4py import PETSc
 
 from femseg.domain import Domain
 from femseg.errors import FemsegError, require_finite
-from femseg.linear import destroy_petsc_objects
+from femseg.release import release_when_dropped
 
 __all__ = [
     "Fixed",
@@ -490,8 +490,8 @@ class MeshMotion:
         self.ksp.setFromOptions()
         for key in merged:
             del options[self._options_prefix + key]
-        self._finalizer = weakref.finalize(self, destroy_petsc_objects, self.ksp, self._A,
-                                           self._R, self._rhs, self._C)
+        self._release = release_when_dropped(self, mesh.comm, self.ksp, self._A,
+                                             self._R, self._rhs, self._C)
 
     # -- queries --------------------------------------------------------------------------------
     def positions(self) -> np.ndarray:

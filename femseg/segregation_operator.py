@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import dolfinx_solver  # noqa: F401  (must precede dolfinx / petsc4py)
 
-import weakref
 
 import numpy as np
 import scipy.sparse as sp
@@ -33,7 +32,7 @@ from dolfinx.fem import petsc as fem_petsc
 from petsc4py import PETSc
 from ufl.algorithms import expand_derivatives
 
-from femseg.linear import destroy_petsc_objects
+from femseg.release import destroy_petsc_objects, release_when_dropped
 from ufl.algorithms.analysis import extract_constants
 
 __all__ = ["PrecomputedStep", "SegregationOperator", "distance2_colouring"]
@@ -124,7 +123,7 @@ class SegregationOperator:
         self.P = _coo_matrix(csr, comm, rows, cols)
         self.T = self._tensor(V)
         self._values = np.empty(cols.size)
-        self._finalizer = weakref.finalize(self, destroy_petsc_objects, self.A, self.P)
+        self._release = release_when_dropped(self, comm, self.A, self.P)
 
     def _tensor(self, V: fem.FunctionSpace) -> sp.csr_matrix:
         tdim = V.mesh.topology.dim
@@ -171,8 +170,8 @@ class SegregationOperator:
         self.A.setValuesCOO(self._values, addv=PETSc.InsertMode.INSERT_VALUES)
 
     def destroy(self) -> None:
-        """Free the PETSc matrices (also done automatically when the operator is dropped)."""
-        self._finalizer()
+        """Free the PETSc matrices now (collective; also done when the operator is dropped)."""
+        self._release.now()
 
 
 class PrecomputedStep:
@@ -217,7 +216,7 @@ class PrecomputedStep:
         self._older_matrix: PETSc.Mat | None = None
         self._base_dt: float | None = None
         self._matrices: list[PETSc.Mat] = []  # destroyed with this object
-        weakref.finalize(self, _destroy_all, self._matrices)
+        release_when_dropped(self, V.mesh.comm, self._matrices)
 
     def prepare(self) -> bool:
         """Build the maps (first call, or dt changed with a dt-dependent tau) and, if dt changed,
@@ -270,13 +269,8 @@ class PrecomputedStep:
         for obj in (self.lhs, self._rhs if isinstance(self._rhs, SegregationOperator) else None):
             if obj is not None:
                 obj.destroy()
-        _destroy_all(self._matrices)
+        destroy_petsc_objects(self._matrices)
         self.lhs = self._rhs = self._rhs_matrix = self._older_matrix = None
-
-
-def _destroy_all(matrices: list[PETSc.Mat]) -> None:
-    while matrices:
-        matrices.pop().destroy()
 
 
 def _assemble(A: PETSc.Mat, form: fem.Form) -> None:

@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import dolfinx_solver  # noqa: F401  (must precede dolfinx)
 
-import weakref
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -45,7 +44,8 @@ from femseg.forms.transport import (
     declared_normal_velocity,
     species_step_form,
 )
-from femseg.linear import LinearSolver, destroy_petsc_objects
+from femseg.linear import LinearSolver
+from femseg.release import release_when_dropped
 from femseg.segregation_operator import PrecomputedStep
 
 
@@ -201,7 +201,7 @@ class SpeciesSystem:
         self._forms: dict[str, tuple] = {}
         self._precondition_with_base = precondition_with_base
         self._rhs: list = []  # per-species right-hand sides (split assembly)
-        weakref.finalize(self, destroy_petsc_objects, self._rhs)
+        release_when_dropped(self, self.comm, self._rhs)
         self._solvers: dict[str, LinearSolver] = {}
         self.iterations: list[int] = []
         self.linear_iterations = 0

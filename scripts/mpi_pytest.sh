@@ -3,16 +3,21 @@
 # (an exception on one rank aborts all). Rank 0 prints to the terminal; other ranks write
 # .pytest-rank<k>.log, shown on failure. The whole suite runs in one mpirun: a process no longer
 # loses MPI communicators per problem built (femseg/communicators.py, tests/test_communicators.py).
+# A test that fails on one rank only leaves the other waiting in a collective: the run is bounded
+# by MPI_PYTEST_TIMEOUT seconds (default 2400; the suite takes ~10 min on 2 ranks) and then killed,
+# printing each rank's log (pytest's faulthandler_timeout has dumped the stacks by then).
 set -u
 N=$1; shift
 VENV=${VENV:-.venv}
+LIMIT=${MPI_PYTEST_TIMEOUT:-2400}
 rm -f .pytest-rank*.log
-"$VENV/bin/mpirun" -n "$N" bash -c '
+timeout --kill-after=30 "$LIMIT" "$VENV/bin/mpirun" -n "$N" bash -c '
   rank=${PMI_RANK:-${OMPI_COMM_WORLD_RANK:-0}}
   if [ "$rank" = 0 ]; then exec "$0" -m mpi4py -m pytest "$@"; fi
   exec "$0" -m mpi4py -m pytest "$@" > ".pytest-rank$rank.log" 2>&1
 ' "$VENV/bin/python" "$@"
 status=$?
+[ $status -eq 124 ] && echo "mpi_pytest: killed after $LIMIT s (a rank waiting in a collective?)"
 if [ $status -ne 0 ]; then
   for f in .pytest-rank*.log; do
     [ -f "$f" ] && { echo "---- $f (tail) ----"; tail -n 40 "$f"; }

@@ -12,6 +12,8 @@ import pytest
 from mpi4py import MPI
 from petsc4py import PETSc
 
+from femseg.release import release_pending
+
 
 def pytest_collection_modifyitems(config, items):
     """Skip tests marked ``skip_in_parallel`` when running on more than one rank."""
@@ -28,6 +30,8 @@ def pytest_collection_modifyitems(config, items):
 def _collect_and_sync():
     """Free DOLFINx/PETSc objects and synchronise ranks after every test.
 
+    Owners femseg frees collectively (:mod:`femseg.release`) and dropped by now are released.
+
     petsc4py defers the destruction of parallel objects found by the garbage collector;
     ``garbage_cleanup(COMM_WORLD)`` destroys those created on the world communicator. Objects
     created on a mesh's own communicator are reached only by ``garbage_cleanup(mesh.comm)``
@@ -36,6 +40,7 @@ def _collect_and_sync():
     """
     yield
     gc.collect()
+    release_pending(MPI.COMM_WORLD)
     PETSc.garbage_cleanup(MPI.COMM_WORLD)
     MPI.COMM_WORLD.barrier()
 

@@ -82,7 +82,8 @@ from femseg.kinematics.heap import HEAP_K_DEFAULT, BoundedHeapKinematics
 from femseg.mixture import Distribution, Mixture
 from femseg.output import FieldWriter, OutputDir, Summary, new_figure, plot_field
 from femseg.progress import Progress
-from femseg.scenes.layer import CN_STARTUP_STEPS, cell_peclet, required_cells
+from femseg.marching import CN_STARTUP_STEPS
+from femseg.scenes.layer import cell_peclet, required_cells
 from femseg.scenes.mixture_input import discretise_feed, feed_distribution, mixture_section
 from femseg.segregation import DensitySegregation, SizeSegregation
 from femseg.species import PicardOptions, SpeciesIntegrals, SpeciesSystem

@@ -11,28 +11,43 @@ with ``S`` the scene's *already scaled* antisymmetric matrix (``kappa_ij`` for t
 flux (chute) or advective outflow ``(w~.n) c_i`` (heap deposition, ``w~ < 0``) through the layer
 bottom, and the inlet profiles ``c_in,i(z~)`` at ``x~ = x_0``.
 
+The layer kinematics are separable (:class:`LayerKinematics`): ``u~ = a(x~) U(z~)``,
+``gamma~ = a(x~) |dU/dz~|``, ``w~ = W(z~)`` with ``a(x~) = 1 + slope x~`` — the chute profiles of
+eqs. (2.20, 2.22) (``a = 1``, ``W = 0``) and the heap of eq. (E.3) (``a = 1 - x~``, ``W' = U``).
+The shear rate entering the forms is always the z~-derivative of the velocity entering the forms:
+of the P1 interpolant of ``U`` (the chute: ``gamma~`` is then the exact cell mean of ``dU/dz~``,
+so the relaxed Bagnold shear ``(1 - z~)^(beta - 1)`` loses nothing in the last cell and the free
+surface node converges at second order), or of the exact UFL expression (the heap: continuity
+``d(u~)/dx~ + d(w~)/dz~ = 0`` holds at every quadrature point, so ``sum_i c_i = 1`` is an exact
+discrete solution).
+
 Two discretisations of the same weak form (:mod:`femseg.forms.transport`) are offered:
 
-* :func:`march_layer` — x~ is time-like (no streamwise diffusion), so the equation is marched on a
-  1-D P1 mesh in ``z~`` with the mass weight ``u~`` (:func:`femseg.marching.march`), backward Euler
-  (first order in ``dx``) or Crank–Nicolson (second order; exact-in-x kinematics only at the new
-  station) in ``x~``. The streamwise flux ``int u~ c_i dz~`` changes by exactly the deposited flux.
+* :func:`march_layer` — x~ is time-like, so the equation is marched on a 1-D P1 mesh in ``z~``
+  (:func:`femseg.marching.march`). Because the kinematics are separable, every operator of the
+  semi-discrete system is fixed in x~ up to the scalar factor ``a(x~)``: :class:`LayerSystem`
+  assembles the mass, transport and segregation parts once from the UFL forms (the segregation
+  term as a precomputed trilinear map of the segregation sums) and forms each stage's equations
+  with banded algebra — no assembly at any station. Species are coupled in one banded Newton
+  solve (few species) or iterated by Picard sweeps of decoupled tridiagonal solves (many species);
+  the crossover :data:`NEWTON_MAX_SPECIES` was measured (BENCHMARKS.md). The streamwise flux
+  ``int u~ c_i dz~`` changes by exactly the deposited flux.
 * :func:`solve_layer_2d` — the steady problem on the ``nx x nz`` rectangle (P1,
-  ``diffusion="normal"``, weak inflow ``(u.n) c_in`` at ``x~ = x_0``, advective outflow at ``x~ = x_end`` and optionally at
-  the bottom), solved by Picard iteration on the lagged percolation velocity.
+  ``diffusion="normal"``, weak inflow ``(u.n) c_in`` at ``x~ = x_0``, advective outflow at
+  ``x~ = x_end`` and optionally at the bottom), solved by Picard iteration on the lagged
+  percolation velocity.
 
 Inlets are imposed by *nodal interpolation*: a discontinuous inlet such as the "inverted" profile of
 eq. (2.21) becomes the P1 interpolant of its node values (each node gets 0 or 1, so ``sum c = 1``
 still holds at every node); the inflow flux used in the budgets is that of the interpolant.
 
-Both solvers check the cell Peclet number of the segregation velocity before solving: with
-``supg="bulk"`` the z-direction is pure Galerkin, which is monotone only for
-``Pe_h = max|S| max gamma~ h_z Pe / 2 <= 1``; otherwise a :class:`FemsegError` names the mesh
-resolution to use. With ``supg="full"`` the guard is skipped. A marching result (and a 2-D
-result with ``supg="full"``) must stay within ``-1e-3 <= c <= 1 + 1e-3`` or a
-:class:`FemsegError` naming the resolution is raised. The 2-D ``supg="bulk"`` path only reports its
-bounds: at a no-slip bottom (u~ = 0) the weak inflow does not pin c at the inlet corner, and the
-P1 solution undershoots there by O(h) (about -4e-3 at nz = 40 for fig. 2.4).
+The guard is measured, not predicted: both paths compute first and then check that
+``-1e-3 <= c <= 1 + 1e-3`` (:data:`BOUNDS_TOLERANCE`) on every species, node and station. A result
+outside is refused with a :class:`FemsegError` naming the setting to change (:func:`bounds_error`):
+the cells across the layer when the segregation cell Peclet number ``Pe_h`` (:func:`cell_peclet`)
+exceeds 1 (with a count larger than the one in use), otherwise the x~-scheme or its tolerance (the
+2-D path: the direction — along or across the layer — whose cell-to-cell jump at the worst node is
+larger). The Peclet number alone refuses nothing: Galerkin in z~ is often bounded above Pe_h = 1.
 """
 
 from __future__ import annotations
@@ -41,70 +56,121 @@ import dolfinx_solver  # noqa: F401  (must precede dolfinx)
 
 import math
 from collections.abc import Callable
-from contextlib import contextmanager
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
+import scipy.linalg.lapack as lapack
+import scipy.sparse as sp
 import ufl
 from dolfinx import fem, mesh
 from mpi4py import MPI
 from scipy.interpolate import RegularGridInterpolator
 
 from femseg.errors import FemsegError, require_choice, require_int, require_positive
-from femseg.forms.transport import TransportTerms
-from femseg.marching import march
+from femseg.forms.transport import SpeciesData, TransportTerms, species_step_form
+from femseg.marching import MarchControl, MarchReport, MarchStep, StageFailure, march
 from femseg.species import PicardOptions, SpeciesIntegrals, SpeciesSystem
 
 __all__ = [
     "BOUNDS_TOLERANCE",
-    "CN_STARTUP_STEPS",
+    "COUPLINGS",
+    "NEWTON_MAX_SPECIES",
     "LayerKinematics",
     "LayerSolution",
+    "LayerSystem",
+    "bounds_error",
     "cell_peclet",
     "march_layer",
     "required_cells",
     "solve_layer_2d",
 ]
 
-CN_STARTUP_STEPS = 4
-"""Backward-Euler steps before Crank–Nicolson (Rannacher start-up) in :func:`march_layer`."""
-
 BOUNDS_TOLERANCE = 1e-3
 """Allowed overshoot of ``c`` outside ``[0, 1]`` before a run is declared non-physical."""
 
+COUPLINGS = ("auto", "newton", "picard")
+NEWTON_KAPPA = 0.1
+NEWTON_MAX_SPECIES = 6
+"""``coupling="auto"``: coupled Newton up to this many species, Picard sweeps above (measured)."""
+
 _BOTTOM, _TOP, _INLET, _OUTLET = 1, 2, 3, 4
-Field2 = Callable[[np.ndarray, np.ndarray], np.ndarray]
+Profile = Callable[[np.ndarray], np.ndarray]
+UflProfile = Callable[[ufl.core.expr.Expr], ufl.core.expr.Expr]
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
 class LayerKinematics:
-    """Dimensionless layer kinematics as NumPy functions of ``(x~, z~)`` arrays of equal shape.
+    """Separable layer kinematics ``u~ = a(x~) U(z~)``, ``gamma~ = a(x~) |U'(z~)|``, ``w~ = W(z~)``.
+
+    ``a(x~) = 1 + slope x~``; continuity ``d(u~)/dx~ + d(w~)/dz~ = slope U + W' = 0``.
 
     Attributes:
-        u: streamwise velocity ``u~(x, z)`` (the marching mass weight; ``> 0`` inside the layer).
-        gamma: shear rate ``gamma~(x, z) >= 0`` (factor of w_p, eq. 3.6).
-        w: normal velocity ``w~(x, z)`` (default zero, as in fully developed chute flow).
+        u: the profile ``U(z~)`` (NumPy).
+        w: ``W(z~)`` (NumPy), or None for ``w~ = 0``.
+        slope: the streamwise factor's slope (0 for a chute, -1 for the heap of eq. E.3).
+        u_ufl, w_ufl: UFL versions of ``U`` and ``W`` of a depth expression. When given, the
+            forms use them (exact kinematics, quadrature-order accurate, shear = UFL derivative);
+            otherwise ``U`` and ``W`` enter as P1 interpolants and the shear rate is the
+            derivative of the interpolated velocity (piecewise constant: exact cell means).
     """
 
-    u: Field2
-    gamma: Field2
-    w: Field2 | None = None
+    u: Profile
+    w: Profile | None = None
+    slope: float = 0.0
+    u_ufl: UflProfile | None = None
+    w_ufl: UflProfile | None = None
 
-    def evaluate(self, x: np.ndarray, z: np.ndarray, *, z_range: tuple[float, float] | None = None
-                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """``(u~, w~, gamma~)`` at the points, broadcast to a common shape.
+    @property
+    def exact(self) -> bool:
+        """Whether the forms use the UFL expressions."""
+        return self.u_ufl is not None
 
-        ``z`` is clipped to ``z_range`` first, so mesh coordinates that overshoot the free surface
-        by round-off never reach profiles such as ``(1 - z~)^(beta - 1)`` (eq. 2.20).
-        """
+    def factor(self, x: float | np.ndarray) -> float | np.ndarray:
+        """The streamwise factor ``a(x~)``."""
+        return 1.0 + self.slope * np.asarray(x, dtype=float)
+
+    def normal(self, z: np.ndarray) -> np.ndarray:
+        """``W(z~)`` (zeros when not given)."""
+        z = np.asarray(z, dtype=float)
+        return np.zeros_like(z) if self.w is None else np.asarray(self.w(z), dtype=float)
+
+    def evaluate(self, x: np.ndarray, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(u~, w~)`` at points ``(x~, z~)`` (broadcast)."""
         x, z = np.broadcast_arrays(np.asarray(x, float), np.asarray(z, float))
-        if z_range is not None:
-            z = np.clip(z, *z_range)
-        u = np.broadcast_to(np.asarray(self.u(x, z), float), x.shape)
-        g = np.broadcast_to(np.asarray(self.gamma(x, z), float), x.shape)
-        w = np.zeros(x.shape) if self.w is None else np.broadcast_to(
-            np.asarray(self.w(x, z), float), x.shape)
-        return u, w, g
+        return self.factor(x) * np.asarray(self.u(z), float), self.normal(z)
+
+    def profiles(self, z: ufl.core.expr.Expr, V: fem.FunctionSpace,
+                 depth: np.ndarray) -> tuple[ufl.core.expr.Expr, ufl.core.expr.Expr]:
+        """UFL ``(U, W)`` on the mesh of ``V``: exact expressions of ``z`` or P1 interpolants.
+
+        Args:
+            z: the depth coordinate as a UFL expression.
+            V: scalar P1 space (for the interpolants).
+            depth: depth of every dof of ``V``.
+        """
+        if self.exact:
+            U = self.u_ufl(z)
+        else:
+            U = fem.Function(V, name="U")
+            U.x.array[:] = self.u(depth)
+        if self.w_ufl is not None:
+            W = self.w_ufl(z)
+        elif self.w is not None:
+            W = fem.Function(V, name="W")
+            W.x.array[:] = self.w(depth)
+        else:
+            W = 0.0 * z
+        return U, W
+
+    def discrete_shear_max(self, z_nodes: np.ndarray) -> float:
+        """``max |U'|`` as the march sees it: cell means (interpolant) or node values (exact)."""
+        u = np.asarray(self.u(z_nodes), dtype=float)
+        means = np.abs(np.diff(u) / np.diff(z_nodes))
+        if self.exact:
+            fine = np.linspace(z_nodes[0], z_nodes[-1], 8 * z_nodes.size + 1)
+            uf = np.asarray(self.u(fine), dtype=float)
+            means = np.abs(np.gradient(uf, fine))
+        return float(means.max())
 
 
 @dataclass(slots=True, kw_only=True)
@@ -122,11 +188,15 @@ class LayerSolution:
         budget: per species ``inflow``, ``deposited``, ``outflow`` (at ``x_end``) totals and the
             relative ``error`` = (inflow - deposited - outflow) / max(|inflow|, tiny).
         sum_drift: ``max |sum_i c_i - 1|``.
-        bounds: global (min, max) of ``c``.
-        picard_iterations: Picard iterations per solve (march: per x-step; 2-D: one entry).
-        linear_iterations: total KSP iterations.
+        bounds: global (min, max) of ``c`` (march: over every step, not only the recorded ones).
+        picard_iterations: nonlinear iterations per step (march: Newton or Picard per x-step;
+            2-D: one entry).
+        linear_iterations: total KSP iterations (2-D).
         dofs: global number of scalar dofs per species.
         cell_peclet: ``Pe_h`` of the segregation velocity on this mesh.
+        march: the march's step report (steps taken, rejected, ...), or None.
+        step_x: march: the accepted stations ``x_0, x_1, ...``; step_deposit: the deposit of
+            every species in each step (stage-weighted outflow), shape ``(steps, n)``.
         functions: 2-D path only, the species :class:`dolfinx.fem.Function` objects.
     """
 
@@ -143,6 +213,9 @@ class LayerSolution:
     linear_iterations: int
     dofs: int
     cell_peclet: float
+    march: MarchReport | None = None
+    step_x: np.ndarray | None = None
+    step_deposit: np.ndarray | None = None
     functions: list = field(default_factory=list)
 
     @property
@@ -170,55 +243,50 @@ def required_cells(segregation: np.ndarray, gamma_max: float, peclet: float,
     return max(1, math.ceil(np.abs(segregation).max() * gamma_max * peclet * depth / 2.0 - 1e-12))
 
 
-def _check_inputs(segregation, peclet, supg, z_range):
-    S = np.asarray(segregation, dtype=float)
-    peclet = require_positive("Pe", peclet)
-    require_choice("numerics.supg", supg, ("bulk", "full"))
-    z_bot, z_top = (float(v) for v in z_range)
-    if not z_top > z_bot:
-        raise FemsegError("z_range", f"got {z_range}", "z_bot < z_top")
-    return S, peclet, z_bot, z_top
+def bounds_error(bounds: tuple[float, float], *, pe_h: float, cells: int, need: int,
+                 cells_field: str, scheme: str | None = None, tol: float | None = None,
+                 along: tuple[str, int] | None = None) -> FemsegError | None:
+    """The error to raise for a solution outside ``[-BOUNDS_TOLERANCE, 1 + BOUNDS_TOLERANCE]``.
 
+    The setting named is the one the measurement points to, and its hint is always a change:
 
-def _guard(S, gamma_max, peclet, depth, n, *, supg, field_name):
-    """Raise if the Galerkin z-direction is under-resolved (supg='bulk'), else return Pe_h."""
-    pe_h = cell_peclet(S, gamma_max, peclet, depth / n)
-    if supg == "bulk" and pe_h > 1.0:
-        need = required_cells(S, gamma_max, peclet, depth)
-        raise FemsegError(
-            field_name,
-            f"{n} cells give a segregation cell Peclet number {pe_h:.3g} > 1 "
-            f"(max|S| = {np.abs(S).max():.3g}, max gamma = {gamma_max:.3g}, Pe = {peclet:.4g})",
-            f">= {need} cells across the layer, or numerics.supg = 'full'",
-        )
-    return pe_h
+    * ``along = (field, cells)`` (2-D: the largest jump at the worst node is along x~): that
+      field, with twice the cells;
+    * ``Pe_h > 1`` (Galerkin across the layer under-resolved): ``cells_field`` with
+      ``max(need, 2 cells)`` cells;
+    * else the x~-scheme ``cn`` (not L-stable: ``esdirk4``), or a tolerance ten times smaller
+      than ``tol`` (adaptive schemes), or twice the cells across the layer.
 
-
-@contextmanager
-def _resolution_hint(S, gamma_max, peclet, depth, pe_h, field_name):
-    """Re-raise solver failures on an under-resolved mesh (Pe_h > 1) naming the cells needed."""
-    try:
-        yield
-    except FemsegError as err:
-        if pe_h <= 1.0:
-            raise
-        need = required_cells(S, gamma_max, peclet, depth)
-        raise FemsegError(field_name, f"{err} — on a mesh with segregation cell Peclet number "
-                          f"{pe_h:.3g} > 1", f">= {need} cells across the layer") from None
-
-
-def _check_bounds(bounds, *, field_name):
+    Returns:
+        None if the bounds hold, else the :class:`FemsegError`.
+    """
     lo, hi = bounds
-    if not (np.isfinite(lo) and np.isfinite(hi)):
-        raise FemsegError(field_name, "the solution is not finite", "a finer mesh")
-    if lo < -BOUNDS_TOLERANCE or hi > 1.0 + BOUNDS_TOLERANCE:
-        raise FemsegError(
-            field_name,
-            f"concentration left [0, 1] (min {lo:.3e}, max {hi:.3e}): the mesh does not resolve "
-            "the segregation boundary layers",
-            f"-{BOUNDS_TOLERANCE:g} <= c <= 1 + {BOUNDS_TOLERANCE:g}: refine the mesh (cells "
-            "across the layer, and the x step), or march with scheme = 'euler'",
-        )
+    slack = BOUNDS_TOLERANCE
+    finite = bool(np.isfinite(lo) and np.isfinite(hi))
+    if finite and lo >= -slack and hi <= 1.0 + slack:
+        return None
+    what = ("the solution is not finite" if not finite else
+            f"concentration left [0, 1] (min {lo:.3e}, max {hi:.3e}; allowed overshoot {slack:g})")
+    if along is not None:
+        field_along, n_along = along
+        return FemsegError(field_along, f"{what}: at the worst node the largest jump is along the "
+                           f"layer ({n_along} cells)",
+                           f">= {2 * n_along} cells along the layer (refine {field_along})")
+    if pe_h > 1.0:
+        return FemsegError(cells_field, f"{what}: {cells} cells across the layer leave the "
+                           f"segregation layers under-resolved (cell Peclet number {pe_h:.3g} > 1)",
+                           f">= {max(need, 2 * cells)} cells across the layer (refine "
+                           f"{cells_field})")
+    if scheme == "cn":
+        return FemsegError("numerics.scheme", f"{what}: Crank-Nicolson is not L-stable and "
+                           "oscillates at the inlet", "scheme = 'esdirk4' (adaptive, L-stable) or "
+                           "'euler'")
+    if tol is not None:
+        return FemsegError("numerics.tol", f"{what} at x~-tolerance {tol:g}",
+                           f"numerics.tol <= {tol / 10:g}")
+    return FemsegError(cells_field, f"{what} with {cells} cells across the layer (cell Peclet "
+                       f"number {pe_h:.3g})", f">= {2 * cells} cells across the layer (refine "
+                       f"{cells_field})")
 
 
 def _inlet_values(inlet, z: np.ndarray, n: int) -> np.ndarray:
@@ -240,6 +308,298 @@ def _gather_sorted(comm, coords: np.ndarray, values: np.ndarray):
     return coords[order], values[order]
 
 
+def _check_inputs(segregation, peclet, supg, z_range, choices):
+    S = np.asarray(segregation, dtype=float)
+    if S.ndim != 2 or S.shape[0] != S.shape[1] or not np.allclose(S, -S.T):
+        raise FemsegError("segregation", f"got shape {S.shape}", "an antisymmetric square matrix")
+    peclet = require_positive("Pe", peclet)
+    require_choice("numerics.supg", supg, choices)
+    z_bot, z_top = (float(v) for v in z_range)
+    if not z_top > z_bot:
+        raise FemsegError("z_range", f"got {z_range}", "z_bot < z_top")
+    return S, peclet, z_bot, z_top
+
+
+# -- the semi-discrete 1-D layer -------------------------------------------------------------
+
+def _band_matvec(ab: np.ndarray, C: np.ndarray) -> np.ndarray:
+    """``X C`` for a tridiagonal ``X`` in LAPACK band storage ``ab`` (3, N[, n]); C (N, n)."""
+    if ab.ndim == 2:
+        ab = ab[:, :, None]
+    P = ab * C  # P[b, m] = X[m - (1 - b), m] c[m]
+    y = P[1]
+    y[:-1] += P[0, 1:]
+    y[1:] += P[2, :-1]
+    return y
+
+
+def _to_bands(A: sp.spmatrix, order: np.ndarray) -> np.ndarray:
+    """Band storage (3, N) of the tridiagonal matrix ``A`` in the node order ``order``."""
+    A = sp.csr_matrix(A)[order][:, order].tocoo()
+    offset = A.col - A.row
+    if np.any(np.abs(offset) > 1):
+        raise FemsegError("numerics", "the 1-D operator is not tridiagonal", "a P1 interval mesh")
+    ab = np.zeros((3, A.shape[0]))
+    np.add.at(ab, (1 - offset, A.col), A.data)
+    return ab
+
+
+class LayerSystem:
+    """The semi-discrete layer equation on a 1-D P1 mesh in z~, assembled once from the forms.
+
+    For species i (nodal vector c_i, z~-sorted), eq. (2.14)/(3.9) reads
+
+        d(a(x) M c_i)/dx = R_i = -(A c_i + a(x) T(s_i) c_i),      s_i = sum_j S_ij c_j,
+
+    with ``M`` the u~-weighted (SUPG) mass matrix, ``A`` the w~-advection, diffusion and outflow
+    operator and ``T(s)`` the segregation operator, linear in the P1 segregation sum ``s``. ``M``
+    and ``A`` are assembled from :func:`~femseg.forms.transport.species_step_form` (``M`` as the
+    difference of the backward-Euler form with ``dt = 1`` and the steady form), ``T`` as the
+    precomputed linear map ``vec(T(s)) = T_map s`` from three assemblies of the split segregation
+    form (a distance-2 colouring of the interval's nodes). Nothing is assembled afterwards.
+
+    Implements :class:`femseg.marching.MarchSystem`. A stage solves
+    ``G(C) = a M C + beta (A C + a T(S C) C) - rhs = 0`` either by Newton on all species at once
+    (``coupling="newton"``: banded LU of the node-major Jacobian with bandwidth 2n - 1; the
+    Jacobian of ``T(s_i) c_i`` is ``T(s_i) dc_i + T(c_i) S dc``, T being symmetric in its two
+    arguments) or by Picard sweeps (``"picard"``: the segregation sums lagged, all species'
+    tridiagonal systems in one LAPACK call per sweep). Both leave the linear part of ``G`` summed
+    over nodes exactly zero, so the flux budget is exact whatever the iteration tolerance.
+
+    Args:
+        kinematics: separable layer kinematics.
+        segregation: scaled antisymmetric matrix ``S`` (n x n).
+        peclet: ``Pe`` (the normal diffusivity is ``1/Pe``).
+        n_cells: cells across the layer.
+        z_range: ``(z_bot, z_top)``.
+        bottom: ``"wall"`` (zero total flux) or ``"outflow"`` (deposition ``(w~.n) c``).
+        supg: ``"bulk"`` (SUPG along w~ with the step-independent tau; Galerkin for the chute's
+            w~ = 0) or ``"off"``.
+        coupling: ``"newton"``, ``"picard"`` or ``"auto"`` (:data:`NEWTON_MAX_SPECIES`).
+        picard: tolerance (max nodal change) and iteration limit of the stage solves.
+        quadrature_degree: quadrature degree of every integral.
+    """
+
+    def __init__(self, kinematics: LayerKinematics, *, segregation: np.ndarray, peclet: float,
+                 n_cells: int, z_range: tuple[float, float], bottom: str = "wall",
+                 supg: str = "bulk", coupling: str = "auto",
+                 picard: PicardOptions = PicardOptions(tol=1e-10),
+                 quadrature_degree: int = 4) -> None:
+        S, peclet, z_bot, z_top = _check_inputs(segregation, peclet, supg, z_range,
+                                                ("bulk", "off"))
+        require_choice("numerics.coupling", coupling, COUPLINGS)
+        require_choice("bottom", bottom, ("wall", "outflow"))
+        self.kinematics, self.S, self.n = kinematics, S, S.shape[0]
+        self.coupling = coupling if coupling != "auto" else (
+            "newton" if self.n <= NEWTON_MAX_SPECIES else "picard")
+        self.picard = picard
+        msh = mesh.create_interval(MPI.COMM_SELF, n_cells, [z_bot, z_top])
+        V = fem.functionspace(msh, ("Lagrange", 1))
+        # coordinates may overshoot the range by round-off: never evaluate (1 - z~)^beta beyond it
+        depth = np.clip(V.tabulate_dof_coordinates()[:, 0], z_bot, z_top)
+        self.order = np.argsort(depth)
+        self.z = depth[self.order]
+        self.N = self.z.size
+        zeta = ufl.SpatialCoordinate(msh)[0]
+        U, W = kinematics.profiles(zeta, V, depth)
+        facets = [mesh.locate_entities_boundary(msh, 0, lambda p, zz=zz: np.isclose(p[0], zz))
+                  for zz in (z_bot, z_top)]
+        idx = np.concatenate(facets).astype(np.int32)
+        val = np.concatenate([np.full(f.size, t, np.int32) for f, t in zip(facets, (_BOTTOM, _TOP))])
+        perm = np.argsort(idx)
+        tags = mesh.meshtags(msh, 0, idx[perm], val[perm])
+        metadata = {"quadrature_degree": quadrature_degree}
+        terms = TransportTerms(
+            velocity=ufl.as_vector([W]), shear_rate=abs(ufl.grad(U)[0]),
+            normal=ufl.as_vector([1.0]), diffusivity=fem.Constant(msh, 1.0 / peclet),
+            dx=ufl.dx(domain=msh, metadata=metadata),
+            ds=ufl.ds(domain=msh, subdomain_data=tags, metadata=metadata),
+            outflow=(_BOTTOM,) if bottom == "outflow" else (), supg=supg, supg_time_term=False)
+        data = SpeciesData(seg=fem.Function(V, name="seg_sum"), c_old=fem.Function(V))
+        steady = species_step_form(V, terms, data, scheme="steady", split=True)
+        euler = species_step_form(V, terms, data, scheme="euler", dt=fem.Constant(msh, 1.0),
+                                  mass=U, split=True)
+
+        def matrix(form) -> sp.csr_matrix:
+            return fem.assemble_matrix(fem.form(form)).to_scipy()
+
+        A = matrix(steady[0])
+        self.A = _to_bands(A, self.order)
+        self.M = _to_bands(matrix(euler[0]) - A, self.order)
+        self.T_map = self._segregation_map(steady[1], data.seg, V)
+        self.outflow_weights = self.A.sum(axis=0)  # column sums: 1^T A
+        self.flux_weights = self.M.sum(axis=0)
+        self._last: tuple | None = None
+        self._lu: tuple | None = None
+        self._rate = 1.0  # contraction rate of the last Newton iteration (Hairer's test)
+        self.newton_tol = 0.0  # Newton stops at max(picard.tol, newton_tol) (march_layer sets it)
+        self._newton_index = self._newton_pattern() if self.coupling == "newton" else None
+
+    def _segregation_map(self, a_seg, seg: fem.Function, V) -> sp.csr_matrix:
+        """``T_map`` (3N x N): band entry (b, m) of ``T(s)`` = row ``b N + m`` of ``T_map s``.
+
+        In 1-D P1 the nodes ``l = 0, 1, 2 (mod 3)`` are a distance-2 colouring: an entry (k, m) of
+        ``T(s)`` gathers the nodes of the cells containing k and m, which have distinct colours, so
+        each entry of the assembly with ``s`` = indicator of one colour belongs to one node.
+        """
+        N, rank = self.N, np.empty(self.N, dtype=np.int64)
+        rank[self.order] = np.arange(N)  # sorted position of every dof
+        form = fem.form(a_seg)
+        rows, cols, vals = [], [], []
+        m = np.arange(N)
+        for colour in range(3):
+            seg.x.array[:] = (rank % 3 == colour).astype(float)
+            ab = _to_bands(fem.assemble_matrix(form).to_scipy(), self.order)
+            for b in range(3):
+                k = m - (1 - b)  # the entry (k, m) of band row b
+                inside = (k >= 0) & (k < N)
+                mm, kk = m[inside], k[inside]
+                nodes = ([mm - 1, mm, mm + 1] if b == 1
+                         else [np.minimum(kk, mm), np.maximum(kk, mm)])
+                for node in nodes:
+                    pick = (node >= 0) & (node < N) & (node % 3 == colour)
+                    rows.append(b * N + mm[pick])
+                    cols.append(node[pick])
+                    vals.append(ab[b, mm[pick]])
+        return sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+                             shape=(3 * N, N))
+
+    # -- MarchSystem ---------------------------------------------------------------------------
+    def segregation_bands(self, V: np.ndarray) -> np.ndarray:
+        """Bands (3, N, n) of ``T(v_i)`` for the columns of ``V`` (N, n)."""
+        return (self.T_map @ V).reshape(3, self.N, -1)
+
+    def flux(self, x: float, C: np.ndarray) -> np.ndarray:
+        """``a(x) M C``."""
+        return self.kinematics.factor(x) * _band_matvec(self.M, C)
+
+    def rate(self, x: float, C: np.ndarray) -> np.ndarray:
+        """``-(A C + a(x) T(S C) C)`` (eq. 2.14 / 3.9 semi-discrete)."""
+        TS = self.segregation_bands(C @ self.S.T)
+        return -(_band_matvec(self.A, C) + self.kinematics.factor(x) * _band_matvec(TS, C))
+
+    def solve_stage(self, x: float, beta: float, rhs: np.ndarray,
+                    guess: np.ndarray) -> tuple[np.ndarray, int]:
+        """Solve ``a M C + beta (A C + a T(S C) C) = rhs`` (Newton or Picard)."""
+        a = float(self.kinematics.factor(x))
+        base = a * self.M + beta * self.A  # (3, N)
+        solve = self._newton if self.coupling == "newton" else self._picard
+        return solve(a, beta, base, rhs, guess)
+
+    def filter_error(self, E: np.ndarray) -> np.ndarray:
+        """The last stage's linear operator applied inversely to a flux error ``E`` (N, n)."""
+        kind, *factors = self._last
+        if kind == "newton":
+            lu, piv, kl, ku = factors
+            out, _ = lapack.dgbtrs(lu, kl, ku, E.ravel(), piv)
+            return out.reshape(E.shape)
+        dl, d, du, du2, piv = factors
+        out, _ = lapack.dgttrs(dl, d, du, du2, piv, E.T.reshape(-1, 1))
+        return out.reshape(self.n, self.N).T
+
+    def _converged(self, change: float, tol: float | None = None) -> bool:
+        if not np.isfinite(change):
+            raise StageFailure("non-finite iterate")
+        return change < (self.picard.tol if tol is None else tol)
+
+    def _jacobian(self, a: float, beta: float, base: np.ndarray, C: np.ndarray):
+        """LU factors of the node-major banded Jacobian of ``G`` at ``C``."""
+        n = self.n
+        kl, ku, target, source, diagonal = self._newton_index
+        TS = self.segregation_bands(C @ self.S.T)
+        TC = self.segregation_bands(C)
+        values = (beta * a) * TC[..., :, None] * self.S  # (3, N, n, n): T(c_i) S_ij
+        values.reshape(-1, n * n)[:, diagonal] += (base[:, :, None] + beta * a * TS).reshape(-1, n)
+        ab = np.zeros((2 * kl + ku + 1, self.N * n))
+        ab.reshape(-1)[target] = values.reshape(-1)[source]
+        lu, piv, info = lapack.dgbtrf(ab, kl, ku)
+        if info != 0:
+            raise StageFailure(f"singular Jacobian (dgbtrf info {info})")
+        return lu, piv
+
+    def _newton(self, a, beta, base, rhs, C):
+        """Simplified Newton: the LU of an earlier Jacobian is reused while it contracts fast."""
+        kl, ku = self._newton_index[:2]
+        lu = self._lu
+        if lu is not None and not (abs(beta / lu[2] - 1.0) < 0.25 and abs(a - lu[3]) < 0.05):
+            lu = None
+        fresh = lu is None
+        if fresh:
+            lu = (*self._jacobian(a, beta, base, C), beta, a)
+            self._rate = 1.0
+        previous = None
+        for k in range(1, self.picard.max_iterations + 1):
+            D = base[:, :, None] + (beta * a) * self.segregation_bands(C @ self.S.T)
+            G = _band_matvec(D, C) - rhs
+            dC, _ = lapack.dgbtrs(lu[0], kl, ku, -G.ravel(), lu[1])
+            change = float(np.abs(dC).max())
+            C = C + dC.reshape(C.shape)
+            rate = self._rate if previous is None else change / max(previous, 1e-300)
+            if (previous is not None and rate > 0.5) or not np.isfinite(change):
+                if fresh or not np.isfinite(change):
+                    self._lu = None
+                    raise StageFailure("Newton did not contract")
+                lu, fresh, previous = (*self._jacobian(a, beta, base, C), beta, a), True, None
+                self._rate = 1.0
+                continue
+            if previous is not None:
+                self._rate = max(rate, 0.01)
+            previous = change
+            left = change * rate / (1.0 - rate) if rate < 1.0 else np.inf  # error left
+            if left < max(self.picard.tol, self.newton_tol):
+                self._lu = lu
+                self._last = ("newton", lu[0], lu[1], kl, ku)
+                return C, k
+        self._lu = None
+        raise StageFailure("Newton did not converge")
+
+    def _newton_pattern(self):
+        """Index maps of the node-major banded Jacobian: entry (b, m, i, j) of the species-blocked
+        bands -> LAPACK band storage (``dgbtrf`` layout, ``kl = ku = 2 n - 1``)."""
+        n, N = self.n, self.N
+        kl = ku = max(1, 2 * n - 1)
+        b, m, i, j = np.meshgrid(np.arange(3), np.arange(N), np.arange(n), np.arange(n),
+                                 indexing="ij")
+        k = m - (1 - b)
+        valid = ((k >= 0) & (k < N)).ravel()
+        r, q = (k * n + i).ravel(), (m * n + j).ravel()
+        target = np.ravel_multi_index((kl + ku + r[valid] - q[valid], q[valid]),
+                                      (2 * kl + ku + 1, N * n))
+        return kl, ku, target, np.flatnonzero(valid), np.arange(n) * (n + 1)
+
+    def _picard(self, a, beta, base, rhs, C):
+        """Picard sweeps: the segregation sums lagged, all species' tridiagonal systems in one
+        LAPACK call (Jacobi order). Anderson mixing of the last sweeps was tried: 8 % fewer sweeps
+        on the 50-species heap, each dearer, so no gain."""
+        n, N = self.n, self.N
+        rhs_t = rhs.T.reshape(-1, 1)
+        for k in range(1, self.picard.max_iterations + 1):
+            D = base[:, :, None] + beta * a * self.segregation_bands(C @ self.S.T)
+            du = D[0].T.copy()
+            du[:, 0] = 0.0  # species blocks do not couple
+            dl = D[2].T.copy()
+            dl[:, -1] = 0.0
+            factors = lapack.dgttrf(dl.ravel()[:-1], D[1].T.ravel(), du.ravel()[1:])
+            if factors[-1] != 0:
+                raise StageFailure(f"singular stage matrix (dgttrf info {factors[-1]})")
+            out, _ = lapack.dgttrs(*factors[:-1], rhs_t)
+            G = out.reshape(n, N).T
+            change = float(np.abs(G - C).max())
+            self._last = ("picard", *factors[:-1])
+            C = G  # a sweep's output: its flux budget is exact
+            if self._converged(change):
+                return C, k
+        raise StageFailure("Picard did not converge")
+
+    def outflow(self, C: np.ndarray) -> np.ndarray:
+        """Bottom outflow of every species, ``1^T A c_i`` (the deposition rate, eq. 3.9)."""
+        return self.outflow_weights @ C
+
+    def streamwise_flux(self, x: float, C: np.ndarray) -> np.ndarray:
+        """``int u~ c_i dz~`` of every species (``1^T a M c_i``)."""
+        return float(self.kinematics.factor(x)) * (self.flux_weights @ C)
+
+
 # -- 1-D marching -----------------------------------------------------------------------------
 
 def march_layer(
@@ -249,160 +609,135 @@ def march_layer(
     peclet: float,
     inlet: Callable[[np.ndarray], np.ndarray],
     n_cells: int,
-    dx: float,
+    scheme: str = "esdirk4",
+    dx: float | None = None,
+    tol: float = 1e-4,
     x_range: tuple[float, float] = (0.0, 1.0),
     z_range: tuple[float, float] = (0.0, 1.0),
     stations: np.ndarray | None = None,
+    record_steps: bool | None = None,
     bottom: str = "wall",
     supg: str = "bulk",
-    scheme: str = "euler",
+    coupling: str = "auto",
     picard: PicardOptions = PicardOptions(tol=1e-10),
-    petsc_options: dict | None = None,
     quadrature_degree: int = 4,
-    comm: MPI.Comm = MPI.COMM_SELF,
+    system: LayerSystem | None = None,
+    on_step: Callable[[MarchStep], None] | None = None,
 ) -> LayerSolution:
     """March the steady layer equation in ``x~`` on a 1-D mesh in ``z~`` (eq. 2.14 / 3.9).
 
+    The march runs on ``MPI.COMM_SELF`` (redundantly on every rank): it is tiny and sequential in
+    x~, and distributing a few hundred 1-D cells made it ~70x slower; parallelism comes from sweeps.
+
     Args:
-        kinematics: ``u~``, ``w~``, ``gamma~`` of the layer.
+        kinematics: separable ``u~``, ``w~`` of the layer (the shear follows from ``u~``).
         segregation: scaled antisymmetric matrix ``S`` (n x n), e.g. ``kappa_ij`` (eq. 2.14).
         peclet: ``Pe``; the normal diffusivity is ``1/Pe``.
         inlet: ``inlet(z) -> (n, len(z))`` concentrations at ``x~ = x_0`` (nodal interpolation).
         n_cells: cells across the layer (``numerics.n_cells``).
-        dx: target x-step; the step grid is uniform and also contains every requested station.
+        scheme: ``"esdirk4"`` (adaptive, fourth order, L-stable; steps chosen for ``tol``),
+            ``"euler"`` (backward Euler, fixed ``dx``) or ``"cn"`` (Crank–Nicolson, fixed ``dx``
+            after a backward-Euler start-up); see :mod:`femseg.marching`.
+        dx: fixed step (euler, cn), or the largest adaptive step (None: unlimited).
+        tol: largest local error of an x~-step, max norm (``esdirk4``; the global error of the
+            fig. 2.4 march came out at 0.4-1 tol, BENCHMARKS.md).
         x_range: ``(x_0, x_end)``.
         z_range: ``(z_bot, z_top)``; ``z_top`` is the free surface.
-        stations: x-positions to record (default: every step).
+        stations: x-positions the march lands on and records (exactly, not interpolated).
+        record_steps: also record every accepted step (default: when ``stations`` is None).
         bottom: ``"wall"`` (zero total flux, eq. 2.15) or ``"outflow"`` (deposition ``(w.n) c``).
-        supg: ``"bulk"`` (Galerkin in z, guarded by the cell Peclet number) or ``"full"``.
-        scheme: ``"euler"`` (backward Euler, first order in dx, L-stable) or ``"cn"``
-            (Crank–Nicolson, second order in dx; its first ``CN_STARTUP_STEPS`` steps are
-            backward Euler to damp the inlet/boundary incompatibility, Rannacher's start-up).
-        picard: Picard options per step.
-        petsc_options: KSP options merged into the defaults (LU).
+        supg: ``"bulk"`` or ``"off"`` (see :class:`LayerSystem`).
+        coupling: species coupling of the stage solves (see :class:`LayerSystem`).
+        picard: tolerance and iteration limit of the stage solves (Newton or Picard).
         quadrature_degree: quadrature degree of every integral.
-        comm: communicator the 1-D mesh is distributed over. The default ``COMM_SELF`` runs the
-            (tiny, sequential-in-x) march redundantly on every rank, which is ~70x faster on two
-            ranks than distributing a few hundred 1-D cells; parallelism comes from sweeps.
+        system: a :class:`LayerSystem` built earlier with the same settings (reused as is).
+        on_step: called after every accepted step with the :class:`~femseg.marching.MarchStep`.
 
     Returns:
         The :class:`LayerSolution` (``path="march"``).
 
     Raises:
-        FemsegError: for bad input, an under-resolved mesh, Picard failure or out-of-bounds c.
+        FemsegError: for bad input, a failed march, or a solution outside
+            ``[-1e-3, 1 + 1e-3]`` (naming the setting to change, see :func:`bounds_error`).
     """
-    S, peclet, z_bot, z_top = _check_inputs(segregation, peclet, supg, z_range)
     n_cells = require_int("numerics.n_cells", n_cells, 1)
-    dx = require_positive("numerics.dx", dx)
-    require_choice("numerics.scheme", scheme, ("euler", "cn"))
-    require_choice("bottom", bottom, ("wall", "outflow"))
+    control = MarchControl(scheme=scheme, dx=dx, tol=tol)
     x0, x_end = (float(v) for v in x_range)
     if not x_end > x0:
         raise FemsegError("x_range", f"got {x_range}", "x_0 < x_end")
-    n = S.shape[0]
+    if system is None:
+        system = LayerSystem(kinematics, segregation=segregation, peclet=peclet, n_cells=n_cells,
+                             z_range=z_range, bottom=bottom, supg=supg, coupling=coupling,
+                             picard=picard, quadrature_degree=quadrature_degree)
+    S, n, z = system.S, system.n, system.z
+    # Newton's error need only be small against the step's error; sum c = 1 and the budgets are
+    # exact after every Newton iteration, so nothing else depends on it
+    system.newton_tol = NEWTON_KAPPA * tol if control.adaptive else 0.0
+    record = np.empty(0) if stations is None else np.asarray(stations, dtype=float).ravel()
+    record_steps = stations is None if record_steps is None else record_steps
+    a_max = float(max(kinematics.factor(x0), kinematics.factor(x_end)))
+    gamma_max = a_max * kinematics.discrete_shear_max(z)
+    pe_h = cell_peclet(S, gamma_max, peclet, (z[-1] - z[0]) / n_cells)
+    need = required_cells(S, gamma_max, peclet, z[-1] - z[0])
 
-    steps = np.linspace(x0, x_end, max(1, math.ceil((x_end - x0) / dx - 1e-9)) + 1)
-    record = steps if stations is None else np.asarray(stations, dtype=float)
-    if np.any(record < x0 - 1e-12) or np.any(record > x_end + 1e-12):
-        raise FemsegError("stations", f"got {record}", f"values in [{x0:g}, {x_end:g}]")
-    grid = np.unique(np.concatenate([steps, record]))
-    grid = grid[np.concatenate([[True], np.diff(grid) > 1e-9 * (x_end - x0)])]
-    record_idx = {int(np.argmin(np.abs(grid - xs))) for xs in record}
+    def failure(bounds):
+        return bounds_error(bounds, pe_h=pe_h, cells=n_cells, need=need,
+                            cells_field="numerics.n_cells", scheme=scheme,
+                            tol=tol if control.adaptive else None)
 
-    msh = mesh.create_interval(comm, n_cells, [z_bot, z_top])
-    msh.topology.create_connectivity(0, 1)
-    V = fem.functionspace(msh, ("Lagrange", 1))
-    z_dofs = V.tabulate_dof_coordinates()[:, 0]
+    C0 = _inlet_values(inlet, z, n)
+    kept: dict[float, np.ndarray] = {}
+    step_x, step_deposit = [x0], []
+    state = {"lo": float(C0.min()), "hi": float(C0.max()), "C": C0,
+             "drift": float(np.abs(C0.sum(axis=1) - 1.0).max())}
 
-    gz = np.linspace(z_bot, z_top, 4 * n_cells + 1)
-    gamma_max = max(float(kinematics.evaluate(np.full_like(gz, xs), gz, z_range=z_range)[2].max())
-                    for xs in grid)
-    pe_h = _guard(S, gamma_max, peclet, z_top - z_bot, n_cells, supg=supg,
-                  field_name="numerics.n_cells")
+    def wanted(x: float, points: np.ndarray) -> bool:
+        return bool(points.size) and float(np.abs(points - x).min()) <= 1e-12 * (x_end - x0)
 
-    u_new, u_old = fem.Function(V, name="u"), fem.Function(V, name="u_old")
-    w_fn, g_fn = fem.Function(V, name="w"), fem.Function(V, name="gamma")
+    if record_steps or wanted(x0, record):
+        kept[x0] = C0
 
-    def set_kinematics(x: float, target: fem.Function, *, all_fields: bool) -> None:
-        u, w, g = kinematics.evaluate(np.full_like(z_dofs, x), z_dofs, z_range=z_range)
-        target.x.array[:] = u
-        if all_fields:
-            w_fn.x.array[:] = w
-            g_fn.x.array[:] = g
+    def observe(step: MarchStep) -> None:
+        C = step.C
+        state["lo"] = min(state["lo"], float(C.min()))
+        state["hi"] = max(state["hi"], float(C.max()))
+        state["drift"] = max(state["drift"], float(np.abs(C.sum(axis=1) - 1.0).max()))
+        state["C"] = C
+        if not (-0.5 < state["lo"] and state["hi"] < 1.5):  # far out: stop early
+            raise failure((state["lo"], state["hi"]))
+        step_x.append(step.x_new)
+        step_deposit.append(sum(w * system.outflow(C_s) for _, C_s, w in step.stages))
+        if record_steps or wanted(step.x_new, record):
+            kept[step.x_new] = C
+        if on_step is not None:
+            on_step(step)
 
-    facets = [mesh.locate_entities_boundary(msh, 0, lambda p, zz=zz: np.isclose(p[0], zz))
-              for zz in (z_bot, z_top)]
-    tags = mesh.meshtags(msh, 0, np.concatenate(facets).astype(np.int32),
-                         np.concatenate([np.full(f.size, t, np.int32)
-                                         for f, t in zip(facets, (_BOTTOM, _TOP))]))
-    order = np.argsort(tags.indices)
-    tags = mesh.meshtags(msh, 0, tags.indices[order], tags.values[order])
-    terms = TransportTerms(
-        velocity=ufl.as_vector([w_fn]), shear_rate=g_fn, normal=ufl.as_vector([1.0]),
-        diffusivity=fem.Constant(msh, 1.0 / peclet), diffusion="isotropic",
-        dx=ufl.Measure("dx", domain=msh), ds=ufl.Measure("ds", domain=msh, subdomain_data=tags),
-        outflow=(_BOTTOM,) if bottom == "outflow" else (), supg=supg,
-    )
-    system = SpeciesSystem(
-        V, terms, segregation=S, scheme=scheme, dt=fem.Constant(msh, dx), mass=u_new,
-        mass_old=u_old, picard=picard, petsc_options=petsc_options,
-        quadrature_degree=quadrature_degree, prefix="layer1d",
-    )
-    integrals = SpeciesIntegrals(system, facets={"bottom": (_BOTTOM,)}, mass=u_new)
-
-    set_kinematics(grid[0], u_new, all_fields=True)
-    system.set_state(_inlet_values(inlet, z_dofs, n))
-    owned = system.n_owned
-    profiles, fluxes, rates = [], [], []
-
-    def record_state(system_: SpeciesSystem) -> None:
-        _, c_sorted = _gather_sorted(comm, z_dofs[:owned, None], system_.C[:owned])
-        profiles.append(c_sorted)
-        fluxes.append(integrals.mass(system_.C))
-        rates.append(integrals.flux("bottom", system_.C) if bottom == "outflow" else np.zeros(n))
-
-    inflow = integrals.mass(system.C)
-    deposited = np.zeros(n)
-    drift, lo, hi = system.sum_drift(), *system.bounds()
-    if 0 in record_idx:
-        record_state(system)
-
-    step = iter(range(1, grid.size))
-
-    def set_station(x_new: float, x_old: float) -> None:
-        if scheme == "cn":  # Rannacher start-up: a few backward-Euler steps smooth the inlet
-            system.scheme = "euler" if next(step) <= CN_STARTUP_STEPS else "cn"
-        set_kinematics(x_old, u_old, all_fields=False)
-        set_kinematics(x_new, u_new, all_fields=True)
-
-    def on_station(k: int, x: float, system_: SpeciesSystem) -> None:
-        nonlocal deposited, drift, lo, hi
-        if bottom == "outflow":
-            # the step's boundary term: theta flux(new) + (1 - theta) flux(old); after advance()
-            # the previous station's state is C_older
-            rate = integrals.flux("bottom", system_.C)
-            if system_.scheme == "cn":
-                rate = 0.5 * (rate + integrals.flux("bottom", system_.C_older))
-            deposited = deposited + (grid[k] - grid[k - 1]) * rate
-        drift = max(drift, system_.sum_drift())
-        b = system_.bounds()
-        lo, hi = min(lo, b[0]), max(hi, b[1])
-        if not (np.isfinite(lo) and np.isfinite(hi)):
-            _check_bounds((lo, hi), field_name="numerics.n_cells")
-        if k in record_idx:
-            record_state(system_)
-
-    with _resolution_hint(S, gamma_max, peclet, z_top - z_bot, pe_h, "numerics.n_cells"):
-        march(system, stations=grid, set_station=set_station, on_station=on_station)
-    outflow = integrals.mass(system.C)
-    _check_bounds((lo, hi), field_name="numerics.scheme" if scheme == "cn" else "numerics.n_cells")
-    z_sorted = np.sort(np.concatenate(comm.allgather(z_dofs[:owned])))
+    try:
+        report = march(system, C0, x_range=(x0, x_end), control=control, stations=record,
+                       on_step=observe)
+    except FemsegError as err:
+        if pe_h > 1.0 and err.field != "numerics.n_cells":
+            raise FemsegError("numerics.n_cells", f"{err} — with {n_cells} cells across the "
+                              f"layer (segregation cell Peclet number {pe_h:.3g} > 1)",
+                              f">= {max(need, 2 * n_cells)} cells across the layer") from None
+        raise
+    bounds = (state["lo"], state["hi"])
+    error = failure(bounds)
+    if error is not None:
+        raise error
+    inflow = system.streamwise_flux(x0, C0)
+    outflow = system.streamwise_flux(x_end, state["C"])
+    deposited = np.sum(step_deposit, axis=0) if step_deposit else np.zeros(n)
+    xs = np.array(sorted(kept))
+    profiles = np.array([kept[x] for x in xs]).reshape(xs.size, z.size, n)
     return LayerSolution(
-        path="march", x=grid[sorted(record_idx)], z=z_sorted, c=np.array(profiles),
-        streamwise_flux=np.array(fluxes), deposition=np.array(rates),
-        budget=_budget(inflow, deposited, outflow), sum_drift=drift, bounds=(lo, hi),
-        picard_iterations=list(system.iterations), linear_iterations=system.linear_iterations,
-        dofs=V.dofmap.index_map.size_global, cell_peclet=pe_h,
+        path="march", x=xs, z=z, c=profiles,
+        streamwise_flux=np.array([system.streamwise_flux(x, kept[x]) for x in xs]).reshape(-1, n),
+        deposition=np.array([system.outflow(kept[x]) for x in xs]).reshape(-1, n),
+        budget=_budget(inflow, deposited, outflow), sum_drift=state["drift"], bounds=bounds,
+        picard_iterations=list(report.iterations), linear_iterations=0, dofs=system.N,
+        cell_peclet=pe_h, march=report, step_x=np.array(step_x),
+        step_deposit=np.array(step_deposit).reshape(-1, n),
     )
 
 
@@ -410,8 +745,6 @@ def _budget(inflow, deposited, outflow) -> dict[str, np.ndarray]:
     scale = np.maximum(np.abs(inflow), 1e-300)
     return {"inflow": inflow, "deposited": deposited, "outflow": outflow,
             "error": np.abs(inflow - deposited - outflow) / scale}
-
-
 # -- 2-D steady -------------------------------------------------------------------------------
 
 def solve_layer_2d(
@@ -430,32 +763,40 @@ def solve_layer_2d(
     picard: PicardOptions = PicardOptions(tol=1e-10, max_iterations=200),
     petsc_options: dict | None = None,
     quadrature_degree: int = 4,
+    check_bounds: bool = True,
+    fields: tuple[str, str] = ("numerics.nx", "numerics.nz"),
     comm: MPI.Comm = MPI.COMM_WORLD,
 ) -> LayerSolution:
     """Solve the steady layer equation on the ``nx x nz`` rectangle (eq. 2.14 / 3.9, P1 FEM).
 
-    The velocity ``(u~, w~)`` and ``gamma~`` are interpolated into P1 Functions; diffusion acts
-    along the normal ``(0, 1)`` only; the inlet enters weakly through ``(u.n) c_in`` at
-    ``x~ = x_0``.
+    The velocity ``(u~, w~)`` enters as a P1 interpolant with the shear rate its z~-derivative
+    (or, for exact kinematics, as UFL expressions of the coordinates); diffusion acts along the
+    normal ``(0, 1)`` only; the inlet enters weakly through ``(u.n) c_in`` at ``x~ = x_0``; an
+    advective outflow leaves at ``x~ = x_end`` (and through the bottom for ``bottom="outflow"``).
 
     Args:
-        kinematics, segregation, peclet, inlet, x_range, z_range, bottom, supg: as for
-            :func:`march_layer` (``supg="bulk"`` stabilises the x-advection only).
-        nx, nz: cells along ``x~`` and ``z~`` (``numerics.nx``, ``numerics.nz``).
+        kinematics, segregation, peclet, inlet, x_range, z_range, bottom: as for
+            :func:`march_layer`.
+        nx, nz: cells along ``x~`` and ``z~``.
+        supg: ``"bulk"`` (SUPG along the bulk velocity, ``sum c = 1`` kept exactly) or ``"full"``
+            (each species' own velocity).
         guess: initial Picard iterate: ``"mixed"`` (the inlet's depth-mean everywhere),
             ``"inlet"`` (the inlet profile extended in x) or a marching :class:`LayerSolution`
             (bilinearly interpolated).
         picard: Picard options (under-relaxation via ``relaxation``).
-        petsc_options: KSP options; default LU (MUMPS in parallel).
+        petsc_options: KSP options merged into LU (PETSc's serially, MUMPS in parallel).
         quadrature_degree: quadrature degree of every integral.
+        check_bounds: raise :func:`bounds_error` for a solution outside
+            ``[-1e-3, 1 + 1e-3]`` (off: the caller inspects ``bounds``).
+        fields: the settings of the cells along and across the layer, for error messages.
         comm: communicator.
 
     Returns:
         The :class:`LayerSolution` (``path="2d"``), with ``c`` on the ``(nx+1) x (nz+1)`` nodes.
     """
-    S, peclet, z_bot, z_top = _check_inputs(segregation, peclet, supg, z_range)
-    nx = require_int("numerics.nx", nx, 1)
-    nz = require_int("numerics.nz", nz, 1)
+    S, peclet, z_bot, z_top = _check_inputs(segregation, peclet, supg, z_range, ("bulk", "full"))
+    nx = require_int(fields[0], nx, 1)
+    nz = require_int(fields[1], nz, 1)
     require_choice("bottom", bottom, ("wall", "outflow"))
     x0, x_end = (float(v) for v in x_range)
     if not x_end > x0:
@@ -464,18 +805,25 @@ def solve_layer_2d(
 
     msh = mesh.create_rectangle(comm, [[x0, z_bot], [x_end, z_top]], [nx, nz],
                                 mesh.CellType.triangle)
-    gx, gz = np.meshgrid(np.linspace(x0, x_end, 2 * nx + 1), np.linspace(z_bot, z_top, 2 * nz + 1))
-    gamma_max = float(kinematics.evaluate(gx, gz, z_range=z_range)[2].max())
-    pe_h = _guard(S, gamma_max, peclet, z_top - z_bot, nz, supg=supg, field_name="numerics.nz")
+    z_nodes = np.linspace(z_bot, z_top, nz + 1)
+    a_max = float(max(kinematics.factor(x0), kinematics.factor(x_end)))
+    gamma_max = a_max * kinematics.discrete_shear_max(z_nodes)
+    pe_h = cell_peclet(S, gamma_max, peclet, (z_top - z_bot) / nz)
+    need = required_cells(S, gamma_max, peclet, z_top - z_bot)
 
     V = fem.functionspace(msh, ("Lagrange", 1))
-    W = fem.functionspace(msh, ("Lagrange", 1, (2,)))
     xyz = V.tabulate_dof_coordinates()
-    u, w, g = kinematics.evaluate(xyz[:, 0], xyz[:, 1], z_range=z_range)
-    vel = fem.Function(W, name="velocity")
-    vel.x.array[:] = np.column_stack([u, w]).ravel()
-    g_fn = fem.Function(V, name="gamma")
-    g_fn.x.array[:] = g
+    xyz[:, 1] = np.clip(xyz[:, 1], z_bot, z_top)  # round-off must not leave the layer
+    X = ufl.SpatialCoordinate(msh)
+    if kinematics.exact:
+        U, W = kinematics.profiles(X[1], V, xyz[:, 1])
+        velocity = ufl.as_vector([(1.0 + kinematics.slope * X[0]) * U, W])
+    else:
+        Wv = fem.functionspace(msh, ("Lagrange", 1, (2,)))
+        u, w = kinematics.evaluate(xyz[:, 0], xyz[:, 1])
+        velocity = fem.Function(Wv, name="velocity")
+        velocity.x.array[:] = np.column_stack([u, w]).ravel()
+    shear = abs(ufl.grad(velocity[0])[1])  # of the velocity the forms see
 
     fdim = msh.topology.dim - 1
     msh.topology.create_connectivity(fdim, msh.topology.dim)
@@ -488,7 +836,7 @@ def solve_layer_2d(
     tags = mesh.meshtags(msh, fdim, idx, val[first])
     outflow = (_OUTLET, _BOTTOM) if bottom == "outflow" else (_OUTLET,)
     terms = TransportTerms(
-        velocity=vel, shear_rate=g_fn, normal=ufl.as_vector([0.0, 1.0]),
+        velocity=velocity, shear_rate=shear, normal=ufl.as_vector([0.0, 1.0]),
         diffusivity=fem.Constant(msh, 1.0 / peclet), diffusion="normal",
         dx=ufl.Measure("dx", domain=msh), ds=ufl.Measure("ds", domain=msh, subdomain_data=tags),
         outflow=outflow, inflow=(_INLET,), supg=supg,
@@ -503,27 +851,35 @@ def solve_layer_2d(
     c_in = _inlet_values(inlet, xyz[:, 1], n)
     system.inflow[:] = c_in
     system.C[:] = _initial_guess(guess, xyz, c_in, inlet, z_bot, z_top)
-    with _resolution_hint(S, gamma_max, peclet, z_top - z_bot, pe_h, "numerics.nz"):
+    try:
         system.solve()
+    except FemsegError as err:
+        if pe_h <= 1.0:
+            raise
+        raise FemsegError(fields[1], f"{err} — with {nz} cells across the layer (segregation "
+                          f"cell Peclet number {pe_h:.3g} > 1)",
+                          f">= {max(need, 2 * nz)} cells across the layer") from None
 
     integrals = SpeciesIntegrals(system, facets={"inlet": (_INLET,), "outlet": (_OUTLET,),
                                                  "bottom": (_BOTTOM,)})
     inflow = -integrals.flux("inlet", system.inflow)
     deposited = integrals.flux("bottom", system.C) if bottom == "outflow" else np.zeros(n)
     out_flux = integrals.flux("outlet", system.C)
-    bounds = system.bounds()
-    if supg == "full":
-        _check_bounds(bounds, field_name="numerics.nz")
-
     owned = system.n_owned
     ij = np.rint((xyz[:owned, :2] - [x0, z_bot]) / [(x_end - x0) / nx, (z_top - z_bot) / nz])
     ij, values = _gather_sorted(comm, ij.astype(np.int64), system.C[:owned])
     c_grid = np.empty((nx + 1, nz + 1, n))
     c_grid[ij[:, 0], ij[:, 1]] = values
     x_nodes = np.linspace(x0, x_end, nx + 1)
-    z_nodes = np.linspace(z_bot, z_top, nz + 1)
-    ug = kinematics.evaluate(*np.meshgrid(x_nodes, z_nodes, indexing="ij"), z_range=z_range)[0]
+    ug = kinematics.evaluate(*np.meshgrid(x_nodes, z_nodes, indexing="ij"))[0]
     flux = np.trapezoid(ug[:, :, None] * c_grid, z_nodes, axis=1)
+    bounds = (float(c_grid.min()), float(c_grid.max()))
+    if check_bounds:
+        along = (fields[0], nx) if _worst_jump_along(c_grid) else None
+        error = bounds_error(bounds, pe_h=pe_h, cells=nz, need=need, cells_field=fields[1],
+                             along=along)
+        if error is not None:
+            raise error
     return LayerSolution(
         path="2d", x=x_nodes, z=z_nodes, c=c_grid, streamwise_flux=flux,
         deposition=np.zeros((0, n)),
@@ -532,6 +888,18 @@ def solve_layer_2d(
         linear_iterations=system.linear_iterations, dofs=V.dofmap.index_map.size_global,
         cell_peclet=pe_h, functions=[system.species_function(i) for i in range(n)],
     )
+
+
+def _worst_jump_along(c: np.ndarray) -> bool:
+    """Whether, at the node furthest outside [0, 1], the largest jump to a neighbour node is along
+    x~ (first axis of ``c[x, z, species]``) rather than across the layer (a measured criterion
+    for which resolution to raise)."""
+    excess = np.maximum(-c, c - 1.0)
+    i, j, s = np.unravel_index(int(np.argmax(excess)), c.shape)
+    col = c[:, :, s]
+    jx = max(abs(col[i, j] - col[k, j]) for k in (i - 1, i + 1) if 0 <= k < col.shape[0])
+    jz = max(abs(col[i, j] - col[i, k]) for k in (j - 1, j + 1) if 0 <= k < col.shape[1])
+    return jx > jz
 
 
 def _initial_guess(guess, xyz, c_in, inlet, z_bot, z_top) -> np.ndarray:

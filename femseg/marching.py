@@ -36,7 +36,12 @@ step, as ``scipy.integrate.solve_ivp`` controls ``atol``: an error per unit step
 :mod:`femseg.timestepping` uses for t, forces thousands of steps through the stiff near-wall
 transient at a mixed inlet, whose local errors are damped downstream anyway), and the next step is
 ``h min(max_growth, max(min_shrink, safety r^(-1/(q+1))))`` with ``r = error / tol`` and ``q`` the
-embedded order. A failed nonlinear solve rejects the step and quarters it. Stations (output points,
+embedded order. A step whose state leaves the admissible set (``MarchSystem.violation``:
+concentrations outside [0, 1]) by ``tol`` more than the march has so far is treated as an error
+of that size: at a no-slip wall the nodes carrying almost no streamwise flux are stiff, and there
+ESDIRK4 (stage order 2) and its embedded estimate share their order-reduced error — measured on
+the inverted inlet at Pe = 1000 (1600 cells, tol 1e-5), the estimate stayed at 5e-6 while the
+wall node went to -2.6e-2 over four steps. A failed nonlinear solve rejects the step and quarters it. Stations (output points,
 the heap's thirds) are hit exactly.
 """
 
@@ -151,6 +156,9 @@ class MarchSystem(Protocol):
 
     def filter_error(self, E: np.ndarray) -> np.ndarray:
         """Map a flux error through the inverse of the last stage's linear operator."""
+
+    def violation(self, C: np.ndarray) -> float:
+        """How far ``C`` lies outside its admissible set (0 inside; concentrations: [0, 1])."""
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -288,6 +296,7 @@ def march(
     if control.dx is not None:
         h = min(h, control.dx)
     history: list[tuple[float, np.ndarray]] = []  # the last step's stages: predictor data
+    violation = system.violation(C)  # largest departure from the admissible set so far
     attempts = 0
     for target in targets:
         while x < target - 1e-12 * span:
@@ -325,7 +334,9 @@ def march(
             if control.adaptive:
                 E = h_step * np.tensordot(tab.b - tab.b_hat, np.asarray(rates), axes=(0, 0))
                 error = float(np.max(np.abs(system.filter_error(E)), initial=0.0))
-                ratio = error / control.tol
+                # a step that leaves the admissible set by more than tol is as bad as an error:
+                # at a no-slip wall the stiff nodes defeat the estimate (order reduction)
+                ratio = max(error, system.violation(stages[-1][1]) - violation) / control.tol
                 factor = (control.max_growth if ratio == 0.0 else
                           control.safety * ratio ** (-1.0 / (tab.embedded_order + 1)))
                 if ratio > 1.0:
@@ -344,6 +355,7 @@ def march(
             history = [(xs, Cs) for xs, Cs, _ in stages]
             x_new = target if target - (x + h_step) < 1e-12 * span else x + h_step
             C_old, C = C, stages[-1][1]
+            violation = max(violation, system.violation(C))
             phi = system.flux(x_new, C)
             rate0 = rates[-1]  # stiffly accurate: the rate at the new state
             report.steps += 1

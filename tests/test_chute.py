@@ -59,8 +59,15 @@ def test_exponential_slip_fractions(slip, k):
 
 
 def test_profile_names_and_bad_profile_parameters():
-    for kind in ("linear", "bagnold", "exponential"):
-        assert chute.make_case(params(profile={"kind": kind})).profile is not None
+    """Each profile kind builds its equation with the scene's parameters (eqs. 2.20, 2.22)."""
+    z = np.linspace(0.0, 1.0, 11)
+    linear = chute.make_case(params(profile={"kind": "linear"})).profile
+    assert np.allclose(linear.streamwise(z), z) and np.allclose(linear.shear(z), 1.0)
+    bagnold = chute.make_case(params(profile={"kind": "bagnold", "beta": 1.5})).profile
+    assert np.allclose(bagnold.streamwise(z), 2.5 / 3.0 * (1.0 - (1.0 - z) ** 1.5))
+    for section, k in (({}, 2.3), ({"k": 3.0}, 3.0), ({"slip": 0.2}, -math.log(0.2))):
+        profile = chute.make_case(params(profile={"kind": "exponential", **section})).profile
+        assert np.allclose(profile.streamwise(z), k / (2.0 * math.expm1(k)) * np.exp(k * z))
     with pytest.raises(FemsegError, match="profile.kind"):
         params(profile={"kind": "parabolic"})
     with pytest.raises(FemsegError, match="profile.slip"):
@@ -112,33 +119,60 @@ def test_dimensionless_mode_overrides_pe_and_kappa():
 
 
 def test_both_paths_agree_on_a_coarse_grid():
-    p = params(numerics={"path": "both", "n_cells": 20, "dx": 0.025, "nx": 40, "nz": 20})
+    # nx = 160: at nx = 40 the 2-D P1 solution undershoots by 1.3e-2 at the no-slip inlet corner
+    # and the guard refuses it (numerics.nx); refining x, not z, removes it (measured)
+    p = params(numerics={"path": "both", "n_cells": 20, "dx": 0.025, "nx": 160, "nz": 20})
     sols = chute.solve(chute.make_case(p))
     diff = chute.path_difference(sols)
     assert diff["max_diff"] < 0.05 and diff["x_min"] == 0.1
     assert np.all(sols["2d"].conservation_error < 1e-8)
 
 
+# max |c(50 cells) - c(200 cells)| at x~ = 0.3, 1 (measured 4.4e-4, 2.0e-2, 2.1e-2, 0.118): about
+# twice the measured values, so a march that lost its spatial accuracy fails
+MEASURED_50_VS_200 = {("mixed", 10.0): 1e-3, ("mixed", 100.0): 4e-2, ("inverted", 10.0): 4e-2,
+                      ("inverted", 100.0): 0.2}
+
+
+def _stress(inlet, pe, cells, **numerics):
+    return chute.solve(chute.make_case(params(
+        mixture={"sizes": [1.0, 2.0, 3.0]}, flow={"Pe": pe}, inlet={"kind": inlet},
+        profile={"kind": "linear"}, numerics={"n_cells": cells, **numerics})))["march"]
+
+
 @pytest.mark.parametrize("inlet", ["mixed", "inverted"])
-@pytest.mark.parametrize("supg", ["bulk", "full"])
-def test_stability_stress(inlet, supg):
-    """Pe up to 1e4 on a coarse mesh: bounded and conservative, or a FemsegError naming the fix."""
-    for pe in (10.0, 100.0, 1000.0, 10000.0):
-        p = params(mixture={"sizes": [1.0, 2.0, 3.0]}, flow={"Pe": pe}, inlet={"kind": inlet},
-                   profile={"kind": "linear"},
-                   numerics={"n_cells": 50, "dx": 0.02, "supg": supg})
-        try:
-            sol = chute.solve(chute.make_case(p))["march"]
-        except FemsegError as err:
-            assert err.field.startswith("numerics")
-            assert "refine" in str(err) or "cells across the layer" in str(err)
-            if supg == "bulk":
-                assert err.field == "numerics.n_cells" and pe > 100
-            continue
-        assert np.all(np.isfinite(sol.c))
+def test_stability_stress(inlet):
+    """Pe = 10 ... 1e4 on a 50-cell layer, a measured guard with determinate outcomes.
+
+    Pe = 10 and 100 (segregation cell Peclet number Pe_h = 0.1, 1.0): bounded, conservative and
+    close to a 200-cell march (:data:`MEASURED_50_VS_200`). Pe = 1000 and 10000 (Pe_h = 10, 100): the march leaves
+    [0, 1] and is refused naming numerics.n_cells with the cells Pe_h <= 1 needs (500, 5000), never
+    the 50 in use; with the 500 cells of the hint the mixed inlet at Pe = 1000 is accepted.
+    """
+    for pe in (10.0, 100.0):
+        sol = _stress(inlet, pe, 50)
+        fine = _stress(inlet, pe, 200)
         assert -1e-3 <= sol.bounds[0] and sol.bounds[1] <= 1 + 1e-3
-        assert np.all(sol.conservation_error < 1e-8)
-        assert supg == "full" or pe <= 100  # the guard passes exactly where 50 cells suffice
+        assert np.all(sol.conservation_error < 1e-10)
+        coarse_on_fine = np.array([[np.interp(fine.z, sol.z, sol.at(x)[:, i]) for i in range(3)]
+                                   for x in (0.3, 1.0)])
+        exact = np.array([fine.at(x).T for x in (0.3, 1.0)])
+        assert np.abs(coarse_on_fine - exact).max() < MEASURED_50_VS_200[inlet, pe]
+    for pe, need in ((1000.0, 500), (10000.0, 5000)):
+        with pytest.raises(FemsegError) as err:
+            _stress(inlet, pe, 50)
+        assert err.value.field == "numerics.n_cells"
+        assert f">= {need} cells" in err.value.allowed and "50 cells" not in err.value.allowed
+    if inlet == "mixed":
+        sol = _stress(inlet, 1000.0, 500)
+        assert -1e-3 <= sol.bounds[0] and sol.bounds[1] <= 1 + 1e-3
+
+
+def test_full_supg_is_a_2d_option():
+    """The march is Galerkin across the layer; asking it for 'full' SUPG is an error."""
+    with pytest.raises(FemsegError) as err:
+        chute.solve(chute.make_case(params(numerics={"supg": "full"})))
+    assert err.value.field == "numerics.supg" and "'bulk'" in err.value.allowed
 
 
 def test_crank_nicolson_overshoot_is_reported_not_written():

@@ -116,7 +116,7 @@ def test_path_difference_shrinks_with_refinement():
 def test_marching_is_first_order_in_dx():
     """Backward Euler in x~: halving dx halves the error of the bottom curve."""
     def bottom(dx):
-        p = _params(mixture={"d_alpha": 0.3}, numerics={"n_z": 40, "dx": dx})
+        p = _params(mixture={"d_alpha": 0.3}, numerics={"n_z": 40, "dx": dx, "scheme": "euler"})
         model = heap.build_model(p)
         sol = heap.march_heap(model, p.numerics)
         return np.interp(np.linspace(0.1, 1.0, 10), sol.x_bottom, heap._mean(model, sol.c_bottom))
@@ -189,10 +189,12 @@ def test_density_heavy_particles_deposit_upstream(density):
 def test_gauss_species_rule_matches_midpoint_curve():
     """A few Gauss species reproduce the many-species midpoint bottom curve."""
     curves = []
+    x = np.linspace(0.0, 1.0, 21)
     for mixture in ({"d_alpha": 0.03}, {"rule": "gauss", "n_nodes": 8}):
         p = _params(mixture=mixture, numerics={"n_z": 40, "dx": 0.05})
         model = heap.build_model(p)
-        curves.append(heap._mean(model, heap.march_heap(model, p.numerics).c_bottom))
+        sol = heap.march_heap(model, p.numerics)  # adaptive steps: compare on one grid
+        curves.append(np.interp(x, sol.x_bottom, heap._mean(model, sol.c_bottom)))
     assert np.abs(curves[0] - curves[1]).max() / curves[0].mean() < 0.01
 
 

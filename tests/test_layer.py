@@ -9,14 +9,13 @@ from scipy.optimize import brentq
 
 from femseg.errors import FemsegError
 from femseg.kinematics.heap import BoundedHeapKinematics
-from femseg.scenes.layer import LayerKinematics, march_layer, required_cells, solve_layer_2d
+from femseg.scenes.layer import (
+    LayerKinematics, bounds_error, march_layer, required_cells, solve_layer_2d,
+)
 
 BETA = 1.37
-BAGNOLD = LayerKinematics(
-    u=lambda x, z: (BETA + 1) / (2 * BETA) * (1 - (1 - z) ** BETA),
-    gamma=lambda x, z: (BETA + 1) / 2 * (1 - z) ** (BETA - 1),
-)
-LINEAR = LayerKinematics(u=lambda x, z: z, gamma=lambda x, z: np.ones_like(z))
+BAGNOLD = LayerKinematics(u=lambda z: (BETA + 1) / (2 * BETA) * (1 - (1 - z) ** BETA))
+LINEAR = LayerKinematics(u=lambda z: z)
 SIZES = np.array([2.0, 3.2, 5.0])
 _S = 0.26 * np.minimum.outer(SIZES, SIZES) * np.log(SIZES[:, None] / SIZES[None, :])
 KAPPA = _S / _S[-1, 0]  # eq. (2.14): kappa_ij = S_ij / S_ls
@@ -33,8 +32,10 @@ def test_march_and_2d_agree_and_converge_together():
     for nz, nx in [(20, 40), (40, 80)]:
         m = march_layer(BAGNOLD, segregation=KAPPA, peclet=PE, inlet=mixed(3), n_cells=nz,
                         dx=1.0 / nx, scheme="cn")
+        # at these resolutions the 2-D solution undershoots by O(h_x) at the no-slip inlet corner
+        # (-1.3e-2, -4.3e-3): the guard would refuse it (numerics.nx); compared here regardless
         s = solve_layer_2d(BAGNOLD, segregation=KAPPA, peclet=PE, inlet=mixed(3), nx=nx, nz=nz,
-                           guess="mixed")
+                           guess="mixed", check_bounds=False)
         assert m.c.shape == s.c.shape == (nx + 1, nz + 1, 3)
         for sol in (m, s):
             assert np.all(sol.conservation_error < 1e-8)
@@ -43,7 +44,7 @@ def test_march_and_2d_agree_and_converge_together():
         diffs.append(np.abs(m.c - s.c)[m.x >= 0.1 - 1e-12].max())
     # the same fixed point from the marching solution as the initial Picard iterate
     warm = solve_layer_2d(BAGNOLD, segregation=KAPPA, peclet=PE, inlet=mixed(3), nx=nx, nz=nz,
-                          guess=m)
+                          guess=m, check_bounds=False)
     assert np.abs(warm.c - s.c).max() < 1e-8
     assert diffs[1] < 0.01
     assert diffs[0] / diffs[1] > 3.0
@@ -70,7 +71,8 @@ def test_euler_marching_is_first_order_in_dx():
     ref = march_layer(BAGNOLD, segregation=KAPPA, peclet=PE, inlet=mixed(3), n_cells=40,
                       dx=1 / 400, scheme="cn", stations=[0.5])
     errors = [np.abs(march_layer(BAGNOLD, segregation=KAPPA, peclet=PE, inlet=mixed(3),
-                                 n_cells=40, dx=dx, stations=[0.5]).c[-1] - ref.c[-1]).max()
+                                 n_cells=40, dx=dx, scheme="euler",
+                                 stations=[0.5]).c[-1] - ref.c[-1]).max()
               for dx in (1 / 25, 1 / 50)]
     assert 0.8 < np.log2(errors[0] / errors[1]) < 1.3
 
@@ -115,8 +117,7 @@ def test_fully_developed_bidisperse_profile_is_logistic():
 def test_heap_deposition_budget_closes_on_both_paths(scheme):
     """Bottom outflow (w~ < 0): inflow = deposited + outflow for each species, both paths."""
     heap = BoundedHeapKinematics(k=2.3)
-    kin = LayerKinematics(u=lambda x, z: heap.streamwise(z, x=x), w=lambda x, z: heap.normal(z),
-                          gamma=lambda x, z: heap.shear(z, x=x))
+    kin = LayerKinematics(u=lambda z: heap.streamwise(z, x=0.0), w=heap.normal, slope=-1.0)
     S = 0.5 * np.array([[0.0, -1.0], [1.0, 0.0]])
     common = dict(segregation=S, peclet=10.0, inlet=mixed(2), x_range=(0.0, 0.8),
                   z_range=(-1.0, 0.0), bottom="outflow")
@@ -164,16 +165,45 @@ def test_resolution_guard_names_the_field_and_the_cells_needed():
     assert err.value.field == "numerics.nz"
 
 
-def test_full_supg_runs_under_resolved_or_fails_cleanly():
-    """supg='full' bypasses the guard; the result is bounded or a FemsegError names the cause."""
-    try:
-        m = march_layer(LINEAR, segregation=KAPPA, peclet=1000.0, inlet=mixed(3), n_cells=100,
-                        dx=0.05, supg="full")
-    except FemsegError as err:
-        assert err.field.startswith("numerics")
-    else:
-        assert np.all(np.isfinite(m.c))
-        assert -1e-3 <= m.bounds[0] and m.bounds[1] <= 1 + 1e-3
+def test_guard_is_measured_not_predicted():
+    """The cell Peclet number refuses nothing; the bounds do.
+
+    Linear profile, Pe = 100: 45 cells (Pe_h = 1.11, which the old guard refused) stay within
+    [-1e-3, 1 + 1e-3] (min c = -4.4e-4) and are accepted, closer to a 400-cell march than 40
+    cells would be; 40 cells (Pe_h = 1.25) reach min c = -4.0e-3 and are refused naming
+    numerics.n_cells with 80 cells (twice those in use; Pe_h <= 1 needs 50).
+    """
+    accepted = march_layer(LINEAR, segregation=KAPPA, peclet=100.0, inlet=mixed(3), n_cells=45,
+                           stations=[1.0])
+    assert accepted.cell_peclet > 1.0
+    assert -1e-3 <= accepted.bounds[0] < -1e-4 and accepted.bounds[1] <= 1.0 + 1e-3
+    fine = march_layer(LINEAR, segregation=KAPPA, peclet=100.0, inlet=mixed(3), n_cells=400,
+                       stations=[1.0])
+    on_fine = np.column_stack([np.interp(fine.z, accepted.z, accepted.c[-1][:, i])
+                               for i in range(3)])
+    assert np.abs(on_fine - fine.c[-1]).max() < 0.05
+    with pytest.raises(FemsegError) as err:
+        march_layer(LINEAR, segregation=KAPPA, peclet=100.0, inlet=mixed(3), n_cells=40)
+    assert err.value.field == "numerics.n_cells" and err.value.allowed.startswith(">= 80 cells")
+    assert "min -4.0" in str(err.value)
+
+
+def test_refusals_name_a_change_of_the_setting_at_fault():
+    """bounds_error names the field the measurement points to, with a value not in use."""
+    common = dict(need=50, cells_field="numerics.n_cells")
+    assert bounds_error((0.0, 1.0), pe_h=5.0, cells=10, **common) is None  # bounded: accepted
+    bad = (-0.01, 1.0)
+    err = bounds_error(bad, pe_h=2.0, cells=100, **common)  # under-resolved across: more cells
+    assert err.field == "numerics.n_cells" and err.allowed.startswith(">= 200 cells")
+    err = bounds_error(bad, pe_h=0.5, cells=100, scheme="cn", **common)  # CN oscillates
+    assert err.field == "numerics.scheme" and "'cn'" not in err.allowed
+    err = bounds_error(bad, pe_h=0.5, cells=100, scheme="esdirk4", tol=1e-4, **common)
+    assert err.field == "numerics.tol" and err.allowed == "numerics.tol <= 1e-05"
+    err = bounds_error(bad, pe_h=2.0, cells=100, along=("numerics.nx", 40), **common)  # 2-D
+    assert err.field == "numerics.nx" and err.allowed.startswith(">= 80 cells along")
+    err = bounds_error((np.nan, 1.0), pe_h=0.5, cells=100, need=50,
+                       cells_field="numerics.nz")
+    assert "not finite" in str(err) and err.allowed.startswith(">= 200 cells")
 
 
 def test_bad_inputs_raise_femseg_errors():

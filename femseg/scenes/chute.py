@@ -24,7 +24,6 @@ from __future__ import annotations
 import dolfinx_solver  # noqa: F401  (must precede dolfinx)
 
 import json
-import math
 import time
 from typing import Any
 
@@ -37,7 +36,10 @@ from femseg.config import OUTPUTS, Field, Params, Section, register_schema, to_j
 from femseg.errors import FemsegError
 from femseg.kinematics.chute import ChuteProfile, make_chute_profile
 from femseg.output import FieldWriter, OutputDir, Summary, new_figure, plot_field, rgb_composite
-from femseg.scenes.layer import LayerKinematics, LayerSolution, march_layer, solve_layer_2d
+from femseg.marching import SCHEMES
+from femseg.scenes.layer import (
+    COUPLINGS, LayerKinematics, LayerSolution, march_layer, solve_layer_2d,
+)
 from femseg.segregation import SizeSegregation
 from femseg.species import PicardOptions
 
@@ -114,15 +116,25 @@ SCHEMA = Section(
         "numerics",
         Field("path", str, default="march", choices=("march", "2d", "both")),
         Field("n_cells", int, default=200, lo=2, doc="march: cells across the layer"),
-        Field("dx", float, default=0.005, lo=0.0, lo_open=True, doc="march: x~ step"),
-        Field("scheme", str, default="euler", choices=("euler", "cn"),
-              doc="march: x~ stepping (euler: monotone; cn: 2nd order, smooth cases)"),
+        Field("scheme", str, default="esdirk4", choices=SCHEMES,
+              doc="march: x~ integrator (esdirk4: adaptive, 4th order, L-stable; euler and cn: "
+                  "fixed dx)"),
+        Field("tol", float, default=1e-4, lo=0.0, lo_open=True,
+              doc="march, esdirk4: largest local x~ error of a step (max norm)"),
+        Field("dx", float, required=False, lo=0.0, lo_open=True,
+              doc="march: the x~ step of euler/cn; the largest step of esdirk4"),
+        Field("coupling", str, default="auto", choices=COUPLINGS,
+              doc="march: species coupling of a stage (Newton, Picard, or by species count)"),
         Field("nx", int, default=100, lo=2, doc="2-D: cells along x~"),
         Field("nz", int, default=50, lo=2, doc="2-D: cells across the layer"),
-        Field("supg", str, default="bulk", choices=("bulk", "full")),
-        Field("picard_tol", float, default=1e-10, lo=0.0, lo_open=True),
+        Field("supg", str, default="bulk", choices=("bulk", "full"),
+              doc="2-D: SUPG along the bulk velocity or each species' velocity (the march is "
+                  "Galerkin across the layer, its bounds checked)"),
+        Field("picard_tol", float, default=1e-10, lo=0.0, lo_open=True,
+              doc="nonlinear tolerance (max change of c): 2-D Picard, march stages"),
         Field("picard_max", int, default=200, lo=1),
-        Field("relaxation", float, default=1.0, lo=0.0, hi=1.0, lo_open=True),
+        Field("relaxation", float, default=1.0, lo=0.0, hi=1.0, lo_open=True,
+              doc="2-D Picard under-relaxation"),
         doc="discretisation",
     ),
     OUTPUTS,
@@ -220,9 +232,9 @@ class ChuteCase:
 
     @property
     def kinematics(self) -> LayerKinematics:
-        """``u~``, ``gamma~`` of the profile (``w~ = 0``, fully developed)."""
-        p = self.profile
-        return LayerKinematics(u=lambda x, z: p.streamwise(z), gamma=lambda x, z: p.shear(z))
+        """``u~(z~)`` of the profile (``w~ = 0``, fully developed); the forms take its P1
+        interpolant and the shear rate as that interpolant's derivative (exact cell means)."""
+        return LayerKinematics(u=self.profile.streamwise)
 
     def groups_summary(self) -> dict[str, Any]:
         """Dimensionless groups and lengths for ``summary.json``."""
@@ -286,22 +298,29 @@ def _stations(params: Params) -> np.ndarray:
 
 
 def solve(case: ChuteCase, *, comm: MPI.Comm = MPI.COMM_WORLD) -> dict[str, LayerSolution]:
-    """Run the numerics path(s) of ``case``; returns ``{"march": ..., "2d": ...}`` as requested."""
+    """Run the numerics path(s) of ``case``; returns ``{"march": ..., "2d": ...}`` as requested.
+
+    Raises:
+        FemsegError: naming the setting to change when a path fails or leaves [0, 1].
+    """
     num, x_end = case.params.numerics, case.params.domain.x_end
     picard = PicardOptions(tol=num.picard_tol, max_iterations=num.picard_max,
                            relaxation=num.relaxation)
     common = dict(segregation=case.kappa, peclet=case.Pe, inlet=case.inlet,
-                  x_range=(0.0, x_end), supg=num.supg, picard=picard)
+                  x_range=(0.0, x_end), picard=picard)
     out: dict[str, LayerSolution] = {}
+    if num["path"] == "march" and num.supg == "full":
+        raise FemsegError("numerics.supg", "'full' SUPG is a 2-D option: the march is Galerkin "
+                          "across the layer and refuses results outside [0, 1]",
+                          "'bulk' with path = 'march', or path = '2d' / 'both'")
     if num["path"] in ("march", "both"):
-        n_steps = max(1, math.ceil(x_end / num.dx - 1e-9))
-        record = np.union1d(np.linspace(0.0, x_end, n_steps + 1), _stations(case.params))
-        out["march"] = march_layer(case.kinematics, n_cells=num.n_cells, dx=num.dx,
-                                   stations=record, scheme=num.scheme, **common)
+        out["march"] = march_layer(case.kinematics, n_cells=num.n_cells, scheme=num.scheme,
+                                   tol=num.tol, dx=num.dx, coupling=num.coupling,
+                                   stations=_stations(case.params), record_steps=True, **common)
     if num["path"] in ("2d", "both"):
         guess = out.get("march", "mixed")
         out["2d"] = solve_layer_2d(case.kinematics, nx=num.nx, nz=num.nz, guess=guess,
-                                   comm=comm, **common)
+                                   supg=num.supg, comm=comm, **common)
     return out
 
 
@@ -481,6 +500,7 @@ def _diagnostics(sol: LayerSolution) -> dict[str, Any]:
         "min_c": sol.bounds[0], "max_c": sol.bounds[1],
         "sum_c_drift": sol.sum_drift,
         "cell_peclet": sol.cell_peclet,
+        **({"march": sol.march.as_dict()} if sol.march is not None else {}),
     }
 
 

@@ -33,20 +33,20 @@ set delta = 12 mm (about 6 d_bar, scaled from ch. 2's delta = 22 mm at q = 3400 
 which eq. (5.5) gives D = 5.5 mm^2/s, close to ch. 2's DEM value 5.1 mm^2/s; with delta = 10 d_bar
 segregation is too weak to order the deposited thirds as fig. 3.4 does.
 
-Two solution paths (``numerics.path``):
+Two solution paths (``numerics.path``), both the generic layer solvers of
+:mod:`femseg.scenes.layer` with the kinematics of eq. (E.3) as exact UFL expressions
+(:func:`layer_kinematics`), so that ``d(u~)/dx~ + d(w~)/dz~ = 0`` holds at every quadrature point
+and ``sum_i c_i = 1`` is an exact discrete solution:
 
 * ``"march"`` (default): x~ is time-like, so the equation is marched in x~ on a 1-D P1 mesh in z~
-  with backward Euler and mass weight u~ (as :mod:`femseg.marching`), solved redundantly on every
-  rank; each species' flux int u~ c_i dz~ changes exactly by its deposition, so the budget
-  closes to round-off. The kinematics are UFL expressions, not interpolants, so that
-  sum_i c_i = 1 is an exact discrete solution (drift = Picard tolerance);
+  (:func:`~femseg.scenes.layer.march_layer`: fixed operators, adaptive ESDIRK4 by default), solved
+  redundantly on every rank; each species' flux int u~ c_i dz~ changes exactly by its deposition,
+  so the budget closes to round-off;
 * ``"2d"``: the steady problem on a P1 triangle mesh of the square, SUPG along the bulk velocity
   (sum c = 1 kept exactly), diffusion along z~ only, Picard on the lagged percolation velocity,
   LU solves (:data:`DIRECT_2D`); ``"both"`` runs both and reports their difference.
 
-The generic solvers of :mod:`femseg.scenes.layer` are not used (only its cell-Peclet guard):
-they interpolate the kinematics into P1 (sum-c drift O(h^2), 2e-4 at 200 cells), marching
-records every profile of every species, and the heap needs the deposition of each third.
+Both refuse results outside ``[-1e-3, 1 + 1e-3]``, naming the resolution to raise.
 
 Outputs: ``summary.json`` (inputs, groups, per-species budgets, iterations, bounds, sum-c drift),
 ``bottom_<path>.csv`` (mean property at the layer bottom vs x~, fig. 3.3 g-i / 3.8 d),
@@ -68,25 +68,26 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-import ufl
 from dolfinx import fem, mesh
 from mpi4py import MPI
+from scipy.interpolate import PchipInterpolator
 
 from femseg import groups
 from femseg.config import (
     OUTPUTS, TABLE, Field, Params, Section, register_schema, to_jsonable, validate,
 )
 from femseg.errors import FemsegError
-from femseg.forms.transport import TransportTerms
 from femseg.kinematics.heap import HEAP_K_DEFAULT, BoundedHeapKinematics
 from femseg.mixture import Distribution, Mixture
 from femseg.output import FieldWriter, OutputDir, Summary, new_figure, plot_field
+from femseg.marching import SCHEMES
 from femseg.progress import Progress
-from femseg.marching import CN_STARTUP_STEPS
-from femseg.scenes.layer import cell_peclet, required_cells
+from femseg.scenes.layer import (
+    COUPLINGS, LayerKinematics, LayerSolution, march_layer, solve_layer_2d,
+)
 from femseg.scenes.mixture_input import discretise_feed, feed_distribution, mixture_section
 from femseg.segregation import DensitySegregation, SizeSegregation
-from femseg.species import PicardOptions, SpeciesIntegrals, SpeciesSystem
+from femseg.species import PicardOptions
 
 __all__ = [
     "DIRECT_2D",
@@ -95,6 +96,7 @@ __all__ = [
     "HeapSolution",
     "build_model",
     "deposited_distributions",
+    "layer_kinematics",
     "march_heap",
     "run",
     "solve_heap_2d",
@@ -104,7 +106,6 @@ THIRDS = ("upstream", "midstream", "downstream")
 DIRECT_2D = {"ksp_type": "preonly", "pc_type": "lu", "pc_factor_mat_solver_type": "mumps"}
 """Default KSP of the 2-D path: GMRES with block-Jacobi/ILU stagnates on two ranks for this
 steady, x~-hyperbolic operator (no streamwise diffusion), and MUMPS is as fast serially."""
-_BOTTOM, _TOP, _INLET, _END = 1, 2, 3, 4
 
 SCHEMA = Section(
     "heap",
@@ -141,15 +142,21 @@ SCHEMA = Section(
         "numerics",
         Field("path", str, default="march", choices=("march", "2d", "both")),
         Field("n_z", int, default=200, lo=4, hi=20000, doc="marching cells across the layer"),
-        Field("dx", float, default=0.005, lo=0.0, hi=0.5, lo_open=True, doc="marching x~ step"),
+        Field("scheme", str, default="esdirk4", choices=SCHEMES,
+              doc="marching in x~: esdirk4 (adaptive, 4th order), cn or euler (fixed dx)"),
+        Field("tol", float, default=1e-4, lo=0.0, lo_open=True,
+              doc="esdirk4: largest local x~ error of a step (max norm)"),
+        Field("dx", float, required=False, lo=0.0, hi=0.5, lo_open=True,
+              doc="marching x~ step of euler/cn; the largest step of esdirk4"),
+        Field("coupling", str, default="auto", choices=COUPLINGS,
+              doc="species coupling of a marching stage (Newton, Picard, by species count)"),
         Field("x_end", float, default=1.0, lo=0.05, hi=1.0, doc="downstream end of the domain"),
-        Field("scheme", str, default="euler", choices=("euler", "cn"),
-              doc="marching in x~: backward Euler (1st order) or Crank-Nicolson (2nd order)"),
         Field("nx_2d", int, default=120, lo=3, hi=4000, doc="2-D cells along x~"),
         Field("nz_2d", int, default=120, lo=2, hi=4000, doc="2-D cells along z~"),
         Field("picard_tol", float, default=1e-9, lo=0.0, lo_open=True),
         Field("picard_max", int, default=100, lo=1),
-        Field("relaxation", float, default=1.0, lo=0.0, hi=1.0, lo_open=True),
+        Field("relaxation", float, default=1.0, lo=0.0, hi=1.0, lo_open=True,
+              doc="2-D Picard under-relaxation"),
         Field("quadrature_degree", int, default=4, lo=1, hi=12),
         Field("petsc", TABLE, required=False,
               doc="KSP options of the 2-D solve, merged into LU (MUMPS)"),
@@ -287,176 +294,92 @@ def _field_species(n: int) -> tuple[int, ...]:
     return tuple(sorted({0, n // 2, n - 1}))
 
 
-def _facet_tags(msh: mesh.Mesh) -> mesh.MeshTags:
-    """Tag the bottom, top, inlet (x~ = 0) and end (x~ = x_end) facets (1-D: bottom, top)."""
-    fdim = msh.topology.dim - 1
-    msh.topology.create_connectivity(fdim, msh.topology.dim)
-    facets = mesh.exterior_facet_indices(msh.topology)
-    mid = mesh.compute_midpoints(msh, fdim, facets)
-    tol = 1e-10
-    if msh.topology.dim == 1:
-        values = np.where(mid[:, 0] < -0.5, _BOTTOM, _TOP)
-    else:
-        values = np.select(
-            [np.abs(mid[:, 1] + 1.0) < tol, np.abs(mid[:, 1]) < tol, np.abs(mid[:, 0]) < tol],
-            [_BOTTOM, _TOP, _INLET], default=_END)
-    order = np.argsort(facets)
-    return mesh.meshtags(msh, fdim, facets[order].astype(np.int32),
-                         values[order].astype(np.int32))
+def layer_kinematics(model: HeapModel) -> LayerKinematics:
+    """Eq. (E.3) as separable layer kinematics: ``u~ = (1 - x~) U(z~)``, ``w~ = W(z~)``, exact
+    UFL expressions in the forms (so ``d(u~)/dx~ + d(w~)/dz~ = 0`` at every quadrature point and
+    ``sum_i c_i = 1`` solves the discrete equations), shear ``gamma~ = dU/dz~ = k U``."""
+    kin = model.kinematics
+    return LayerKinematics(u=lambda z: kin.streamwise(z, x=0.0), w=kin.normal, slope=-1.0,
+                           u_ufl=lambda z: kin.ufl_streamwise(z, 0.0), w_ufl=kin.ufl_normal)
 
 
-def _gather_grid(comm: MPI.Comm, coords: np.ndarray, values: np.ndarray, nx: int, nz: int,
-                 x_end: float) -> np.ndarray | None:
-    """Place owned nodal values at structured-grid nodes (x_i, z_j) on rank 0."""
-    parts = comm.gather((coords, values), root=0)
-    if comm.rank != 0:
-        return None
-    grid = np.full((nz + 1, nx + 1) + values.shape[1:], np.nan)
-    for xz, v in parts:
-        i = np.rint(xz[:, 0] / x_end * nx).astype(int)
-        j = np.rint((xz[:, 1] + 1.0) * nz).astype(int)
-        grid[j, i] = v
-    return grid
+def _layer_inputs(model: HeapModel, numerics: Params) -> dict[str, Any]:
+    """What both paths pass to the layer solvers: the layer ``[0, x_end] x [-1, 0]``, the feed
+    at ``x~ = 0``, deposition through ``z~ = -1``."""
+    feed = model.feed
+    return dict(segregation=model.Lambda, peclet=model.Pe,
+                inlet=lambda z: np.tile(feed[:, None], (1, np.size(z))),
+                x_range=(0.0, numerics.x_end), z_range=(-1.0, 0.0), bottom="outflow",
+                picard=PicardOptions(tol=numerics.picard_tol, max_iterations=numerics.picard_max,
+                                     relaxation=numerics.relaxation),
+                quadrature_degree=numerics.quadrature_degree)
 
 
-def _stats(system: SpeciesSystem, t0: float, dofs: int) -> dict[str, Any]:
-    lo, hi = system.bounds()
-    return {"dofs_per_species": dofs, "dofs_total": dofs * system.n,
-            "picard_iterations_total": int(sum(system.iterations)),
-            "picard_iterations_max": int(max(system.iterations, default=0)),
-            "linear_iterations": int(system.linear_iterations),
-            "c_min": lo, "c_max": hi, "sum_drift": system.sum_drift(),
-            "solve_time_s": time.perf_counter() - t0}
+def _stats(sol: LayerSolution, n: int, t0: float) -> dict[str, Any]:
+    stats = {"dofs_per_species": sol.dofs, "dofs_total": sol.dofs * n,
+             "picard_iterations_total": int(sum(sol.picard_iterations)),
+             "picard_iterations_max": int(max(sol.picard_iterations, default=0)),
+             "linear_iterations": int(sol.linear_iterations),
+             "c_min": sol.bounds[0], "c_max": sol.bounds[1], "sum_drift": sol.sum_drift,
+             "cell_peclet": sol.cell_peclet, "solve_time_s": time.perf_counter() - t0}
+    if sol.march is not None:
+        stats["march"] = sol.march.as_dict()
+    return stats
 
 
-def _guard(model: HeapModel, n_cells: int, field: str) -> float:
-    """Cell Peclet number of the percolation velocity across the layer; raise if above 1.
-
-    The z~-direction is pure Galerkin (SUPG acts along the bulk velocity only), which is
-    monotone for Pe_h = max|Lambda| max(gamma~) h Pe / 2 <= 1 (:func:`layer.cell_peclet`).
-    """
-    gamma_max = float(model.kinematics.shear(np.array(0.0), x=0.0))
-    pe_h = cell_peclet(model.Lambda, gamma_max, model.Pe, 1.0 / n_cells)
-    if pe_h > 1.0:
-        need = required_cells(model.Lambda, gamma_max, model.Pe, 1.0)
-        raise FemsegError(field, f"{n_cells} cells give a segregation cell Peclet number "
-                          f"{pe_h:.3g} > 1", f">= {need} cells across the layer")
-    return pe_h
-
-
-def _picard(n: Params) -> PicardOptions:
-    return PicardOptions(tol=n.picard_tol, max_iterations=n.picard_max, relaxation=n.relaxation)
+def _grids(model: HeapModel, x: np.ndarray, c: np.ndarray, x_grid: np.ndarray):
+    """Mean a~ and the field species on the structured grid (z, x) from profiles ``c[x, z, i]``
+    (PCHIP in x between the recorded stations of a march)."""
+    if not np.array_equal(x, x_grid):
+        c = PchipInterpolator(x, c, axis=0)(x_grid)
+    mean = np.moveaxis(c @ model.a, 0, 1)
+    return mean, np.moveaxis(c[..., list(_field_species(model.n))], 0, 1)
 
 
 def march_heap(model: HeapModel, numerics: Params, *,
                on_station: Callable[[int, float, np.ndarray], None] | None = None,
                progress: Progress | None = None) -> HeapSolution:
-    """March eq. (3.9) in x~ on a 1-D mesh in z~ (mass weight u~; eq. 2.14).
+    """March eq. (3.9) in x~ on a 1-D mesh in z~ (:func:`femseg.scenes.layer.march_layer`).
 
-    ``numerics.scheme``: backward Euler, or Crank-Nicolson with gamma~ at the step midpoint (so
-    the x~-dependence of the shear rate keeps second order) after ``CN_STARTUP_STEPS`` Euler steps
-    (Rannacher start-up: the well-mixed inlet is incompatible with the segregated boundary
-    layers). The Picard iteration of each station starts from the linear extrapolation of the
-    two previous stations. Deposition is the outflow (-w~) c = c/2 through z~ = -1, weighted
-    over a step as the scheme weights it; the budget per species, feed = sum of the step
-    deposits + int u~(x_end) c dz~, holds to round-off. The 1-D problem is
-    tiny and sequential in x~, so it is solved redundantly on every rank (``COMM_SELF``):
-    distributing a few hundred cells over ranks made it ~50x slower.
+    ``numerics.scheme``: ``esdirk4`` (adaptive for ``numerics.tol``), ``cn`` or ``euler``
+    (fixed ``dx``). The march lands on the thirds' boundaries x_end/3, 2 x_end/3, so every step
+    deposits into one third: the deposit of a step is its stage-weighted outflow (-w~) c = c/2
+    through z~ = -1, and the budget per species, feed = sum of the step deposits + int u~(x_end)
+    c dz~, holds to round-off. The bottom curve is reported at the accepted steps; the maps are
+    the recorded profiles interpolated (PCHIP) onto ``n_z + 1`` columns.
 
     Args:
         model: from :func:`build_model`.
-        numerics: the ``[numerics]`` parameters (``n_z``, ``dx``, ``x_end``, Picard options).
-        on_station: ``cb(k, x, c_bottom)`` after every accepted station (outputs as the run goes).
-        progress: optional progress bar, updated once per station.
+        numerics: the ``[numerics]`` parameters (``n_z``, ``scheme``, ``tol``, ``dx``, ...).
+        on_station: ``cb(k, x, c_bottom)`` after every accepted step (outputs as the run goes).
+        progress: optional progress bar over x~ (1000 units).
     """
     t0 = time.perf_counter()
-    n_steps = max(1, round(numerics.x_end / numerics.dx))
-    stations = np.linspace(0.0, numerics.x_end, n_steps + 1)
-    _guard(model, numerics.n_z, "numerics.n_z")
-    comm = MPI.COMM_SELF
-    msh = mesh.create_interval(comm, numerics.n_z, [-1.0, 0.0])
-    V = fem.functionspace(msh, ("Lagrange", 1))
-    kin = model.kinematics
-    z = V.tabulate_dof_coordinates()[:, 0]
-    # Kinematics as UFL expressions of z~ (not interpolants): then d(u~)/dx~ + d(w~)/dz~ = 0
-    # holds at every quadrature point and sum_i c_i = 1 solves the discrete equations.
-    zeta = ufl.SpatialCoordinate(msh)[0]
-    x_new_c, x_old_c = fem.Constant(msh, 0.0), fem.Constant(msh, 0.0)
-    x_gamma = fem.Constant(msh, 0.0)  # x~ of gamma~: the new station (Euler), midpoint (CN)
-    u_new = kin.ufl_streamwise(zeta, x_new_c)
-    tags = _facet_tags(msh)
-    terms = TransportTerms(
-        velocity=ufl.as_vector([kin.ufl_normal(zeta)]), shear_rate=kin.ufl_shear(zeta, x_gamma),
-        normal=ufl.as_vector([1.0]), diffusivity=fem.Constant(msh, 1.0 / model.Pe),
-        dx=ufl.dx(domain=msh), ds=ufl.ds(domain=msh, subdomain_data=tags), outflow=(_BOTTOM,),
-        supg="bulk")
-    dt = fem.Constant(msh, stations[1] - stations[0])
-    system = SpeciesSystem(V, terms, segregation=model.Lambda, scheme=numerics.scheme, dt=dt,
-                           mass=u_new, mass_old=kin.ufl_streamwise(zeta, x_old_c),
-                           picard=_picard(numerics),
-                           quadrature_degree=numerics.quadrature_degree, prefix="heap_march")
-    ints = SpeciesIntegrals(system, facets={}, mass=u_new)
-    system.set_state(np.tile(model.feed, (system.n_local, 1)))
-    owned = system.n_owned
-    bottom_dof = np.flatnonzero(np.isclose(z, -1.0))
-    field_species = _field_species(model.n)
+    x_end = numerics.x_end
+    done = [0]
 
-    def bottom_values(C: np.ndarray) -> np.ndarray:
-        return C[bottom_dof[0]].copy()
-
-    def set_station(x_new: float, x_old: float) -> None:
-        x_new_c.value, x_old_c.value = x_new, x_old
-
-    set_station(0.0, 0.0)
-    feed = ints.mass(system.C)
-    c_bottom = [bottom_values(system.C)]
-    step_deposit = []
-    coords = [np.column_stack([np.zeros(owned), z[:owned]])]
-    samples = [np.column_stack([system.C[:owned] @ model.a, system.C[:owned, field_species]])]
-    for k in range(1, stations.size):
-        x_old, x_new = stations[k - 1], stations[k]
-        set_station(x_new, x_old)
-        dt.value = x_new - x_old
-        guess = system.C_old if k == 1 else 2.0 * system.C_old - system.C_older
-        euler = numerics.scheme == "euler" or k <= CN_STARTUP_STEPS  # Rannacher start-up
-        x_gamma.value = x_new if euler else 0.5 * (x_old + x_new)
-        system.solve(guess=guess, scheme="euler" if euler else None)
-        system.advance()
-        c_bottom.append(bottom_values(system.C))
-        # outflow (-w~(-1)) c = c/2 through z~ = -1, weighted as the scheme weights it
-        weights = (0.0, 1.0) if euler else (0.5, 0.5)
-        step_deposit.append(0.5 * (x_new - x_old) * (weights[0] * c_bottom[-2]
-                                                     + weights[1] * c_bottom[-1]))
-        coords.append(np.column_stack([np.full(owned, x_new), z[:owned]]))
-        samples.append(np.column_stack([system.C[:owned] @ model.a,
-                                        system.C[:owned, field_species]]))
+    def on_step(step) -> None:
         if on_station is not None:
-            on_station(k, x_new, c_bottom[-1])
+            on_station(step.index, step.x_new, step.C[0].copy())
         if progress is not None:
-            progress.update(x=f"{x_new:.3f}", its=system.iterations[-1])
-    c_bottom = np.array(c_bottom)
-    end = ints.mass(system.C)
-    deposited = _deposit_thirds(stations, np.array(step_deposit), numerics.x_end)
-    grid = _gather_grid(comm, np.concatenate(coords), np.concatenate(samples), n_steps,
-                        numerics.n_z, numerics.x_end)
+            units = round(1000 * step.x_new / x_end)
+            progress.update(units - done[0], x=f"{step.x_new:.3f}", its=step.iterations)
+            done[0] = units
+
+    sol = march_layer(layer_kinematics(model), n_cells=numerics.n_z, scheme=numerics.scheme,
+                      tol=numerics.tol, dx=numerics.dx, coupling=numerics.coupling,
+                      stations=x_end * np.array([1.0, 2.0]) / 3.0, record_steps=True,
+                      cells_field="numerics.n_z", on_step=on_step, **_layer_inputs(model, numerics))
+    third = np.searchsorted(x_end * np.array([1.0, 2.0]) / 3.0, sol.step_x[1:] - 1e-12 * x_end)
+    deposited = np.array([sol.step_deposit[third == t].sum(axis=0) for t in range(3)])
+    x_grid = np.linspace(0.0, x_end, numerics.n_z + 1)
+    mean, species = _grids(model, sol.x, sol.c, x_grid)
     return HeapSolution(
-        path="march", x_bottom=stations, c_bottom=c_bottom, deposited=deposited,
-        feed_flux=feed, deposited_flux=deposited.sum(axis=0), end_flux=end,
-        grid_x=stations, grid_z=np.linspace(-1.0, 0.0, numerics.n_z + 1),
-        grid_mean=None if grid is None else grid[..., 0],
-        grid_species=None if grid is None else grid[..., 1:], field_species=field_species,
-        stats={**_stats(system, t0, V.dofmap.index_map.size_global), "stations": n_steps})
-
-
-def _deposit_thirds(stations: np.ndarray, step: np.ndarray, x_end: float) -> np.ndarray:
-    """Deposited volume per third; step k deposits ``step[k-1]`` evenly over (x_{k-1}, x_k]."""
-    edges = np.array([0.0, x_end / 3.0, 2.0 * x_end / 3.0, x_end])
-    lo, hi = stations[:-1], stations[1:]
-    out = np.zeros((3, step.shape[1]))
-    for t in range(3):
-        overlap = np.clip(np.minimum(hi, edges[t + 1]) - np.maximum(lo, edges[t]), 0.0, None)
-        out[t] = (overlap / (hi - lo)) @ step
-    return out
+        path="march", x_bottom=sol.x, c_bottom=sol.c[:, 0, :], deposited=deposited,
+        feed_flux=sol.budget["inflow"], deposited_flux=deposited.sum(axis=0),
+        end_flux=sol.budget["outflow"], grid_x=x_grid, grid_z=sol.z, grid_mean=mean,
+        grid_species=species, field_species=_field_species(model.n),
+        stats={**_stats(sol, model.n, t0), "stations": int(sol.march.steps)})
 
 
 def _trace_thirds(x: np.ndarray, flux: np.ndarray, x_end: float) -> np.ndarray:
@@ -472,58 +395,30 @@ def _trace_thirds(x: np.ndarray, flux: np.ndarray, x_end: float) -> np.ndarray:
 
 
 def solve_heap_2d(model: HeapModel, numerics: Params, *, comm: MPI.Comm) -> HeapSolution:
-    """Steady eq. (3.9) on the square, P1 triangles, SUPG along (u~, w~), Picard.
+    """Steady eq. (3.9) on the square (:func:`femseg.scenes.layer.solve_layer_2d`, exact UFL
+    kinematics): SUPG along (u~, w~), Picard, LU (:data:`DIRECT_2D` merged with
+    ``numerics.petsc``).
 
     The feed enters through x~ = 0 ((u.n) c_in), material deposits through z~ = -1 ((u.n) c),
     and a domain cut at x_end < 1 lets (u.n) c leave through x~ = x_end. Diffusion acts along z~
-    only (delta/L << 1, eq. 2.13 -> 2.14). Linear solves: :data:`DIRECT_2D` merged with
-    ``numerics.petsc``.
+    only (delta/L << 1, eq. 2.13 -> 2.14). A result outside [-1e-3, 1 + 1e-3] is refused naming
+    ``numerics.nx_2d`` or ``numerics.nz_2d`` (the direction of the larger jump at the worst node).
     """
     t0 = time.perf_counter()
-    nx, nz, x_end = numerics.nx_2d, numerics.nz_2d, numerics.x_end
-    _guard(model, nz, "numerics.nz_2d")
-    msh = mesh.create_rectangle(comm, [[0.0, -1.0], [x_end, 0.0]], [nx, nz],
-                                cell_type=mesh.CellType.triangle)
-    V = fem.functionspace(msh, ("Lagrange", 1))
-    tags = _facet_tags(msh)
-    X = ufl.SpatialCoordinate(msh)
-    kin = model.kinematics
-    terms = TransportTerms(
-        velocity=kin.ufl_velocity(X), shear_rate=kin.ufl_shear_rate(X),
-        normal=ufl.as_vector([0.0, 1.0]), diffusivity=fem.Constant(msh, 1.0 / model.Pe),
-        diffusion="normal", dx=ufl.dx(domain=msh), ds=ufl.ds(domain=msh, subdomain_data=tags),
-        outflow=(_BOTTOM, _END), inflow=(_INLET,), supg="bulk")
-    system = SpeciesSystem(V, terms, segregation=model.Lambda, scheme="steady",
-                           with_inflow=True, picard=_picard(numerics),
-                           petsc_options={**DIRECT_2D, **dict(numerics.petsc or {})},
-                           quadrature_degree=numerics.quadrature_degree, prefix="heap_2d")
-    feed = np.tile(model.feed, (system.n_local, 1))
-    system.inflow[:] = feed
-    system.set_state(feed)
-    ints = SpeciesIntegrals(system, facets={"bottom": (_BOTTOM,), "inlet": (_INLET,),
-                                            "end": (_END,)})
-    system.solve()
-    owned = system.n_owned
-    xz = V.tabulate_dof_coordinates()[:owned, :2]
-    field_species = _field_species(model.n)
-    C = system.C[:owned]
-    grid = _gather_grid(comm, xz, np.column_stack([C @ model.a, C[:, field_species]]), nx, nz,
-                        x_end)
-    at_bottom = np.isclose(xz[:, 1], -1.0)
-    parts = comm.allgather((xz[at_bottom, 0], C[at_bottom]))
-    xb = np.concatenate([p[0] for p in parts])
-    cb = np.concatenate([p[1] for p in parts])
-    xb, first = np.unique(xb, return_index=True)
-    cb = cb[first]
+    sol = solve_layer_2d(layer_kinematics(model), nx=numerics.nx_2d, nz=numerics.nz_2d,
+                         supg="bulk", petsc_options={**DIRECT_2D, **dict(numerics.petsc or {})},
+                         fields=("numerics.nx_2d", "numerics.nz_2d"), comm=comm,
+                         **_layer_inputs(model, numerics))
+    c_bottom = sol.c[:, 0, :]
+    outflow_speed = -float(model.kinematics.normal(np.array(-1.0)))  # (w~.n) at z~ = -1
+    mean, species = _grids(model, sol.x, sol.c, sol.x)
     return HeapSolution(
-        path="2d", x_bottom=xb, c_bottom=cb, deposited=_trace_thirds(xb, 0.5 * cb, x_end),
-        feed_flux=-ints.flux("inlet", system.inflow),
-        deposited_flux=ints.flux("bottom", system.C),
-        end_flux=ints.flux("end", system.C), grid_x=np.linspace(0.0, x_end, nx + 1),
-        grid_z=np.linspace(-1.0, 0.0, nz + 1),
-        grid_mean=None if grid is None else grid[..., 0],
-        grid_species=None if grid is None else grid[..., 1:], field_species=field_species,
-        stats=_stats(system, t0, V.dofmap.index_map.size_global))
+        path="2d", x_bottom=sol.x, c_bottom=c_bottom,
+        deposited=_trace_thirds(sol.x, outflow_speed * c_bottom, numerics.x_end),
+        feed_flux=sol.budget["inflow"], deposited_flux=sol.budget["deposited"],
+        end_flux=sol.budget["outflow"], grid_x=sol.x, grid_z=sol.z, grid_mean=mean,
+        grid_species=species, field_species=_field_species(model.n),
+        stats=_stats(sol, model.n, t0))
 
 
 def deposited_distributions(model: HeapModel, sol: HeapSolution) -> dict[str, np.ndarray]:
@@ -659,17 +554,16 @@ def _write_comparison_figures(model: HeapModel, sols: list[HeapSolution], out: O
 
 def _march_reporting(model: HeapModel, numerics: Params, summary: Summary, *, comm: MPI.Comm,
                      quiet: bool) -> HeapSolution:
-    """March with a progress bar, rewriting ``summary.json`` every tenth of the heap."""
-    n_steps = max(1, round(numerics.x_end / numerics.dx))
-    every = max(1, n_steps // 10)
+    """March with a progress bar over x~, rewriting ``summary.json`` every tenth of the heap."""
+    tenth = [0]
 
     def flush(k: int, x: float, c_bottom: np.ndarray) -> None:
-        if k % every == 0:
-            summary.set(progress={"path": "march", "x": x})
+        if int(10 * x / numerics.x_end) > tenth[0]:
+            tenth[0] = int(10 * x / numerics.x_end)
+            summary.set(progress={"path": "march", "x": x, "steps": k})
             summary.flush()
 
-    with Progress(n_steps, comm=comm, enabled=False if quiet else None,
-                  label="heap march") as bar:
+    with Progress(1000, comm=comm, enabled=False if quiet else None, label="heap march") as bar:
         return march_heap(model, numerics, on_station=flush, progress=bar)
 
 

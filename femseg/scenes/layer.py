@@ -373,20 +373,26 @@ class LayerSystem:
         n_cells: cells across the layer.
         z_range: ``(z_bot, z_top)``.
         bottom: ``"wall"`` (zero total flux) or ``"outflow"`` (deposition ``(w~.n) c``).
-        supg: ``"bulk"`` (SUPG along w~ with the step-independent tau; Galerkin for the chute's
-            w~ = 0) or ``"off"``.
+        supg: ``"bulk"`` only: SUPG along w~ with the step-independent tau (Galerkin for the
+            chute's w~ = 0); the segregation direction is Galerkin and its bounds are checked.
         coupling: ``"newton"``, ``"picard"`` or ``"auto"`` (:data:`NEWTON_MAX_SPECIES`).
         picard: tolerance (max nodal change) and iteration limit of the stage solves.
         quadrature_degree: quadrature degree of every integral.
+        mass: ``"lumped"`` (default: the row sums of ``M`` on its diagonal, so ``M 1``, the
+            budgets and ``sum c = 1`` are unchanged) or ``"consistent"``. The consistent matrix
+            is 1.5x more accurate on fig. 2.4 but not monotone: from a step inlet (eq. 2.21) the
+            semi-discrete solution itself undershoots by 2 % before the step smooths out (Pe =
+            100, 100 cells), which a marcher that resolves it (esdirk4) exposes; lumped, it
+            stays within [0, 1] whenever Pe_h <= 1.
     """
 
     def __init__(self, kinematics: LayerKinematics, *, segregation: np.ndarray, peclet: float,
                  n_cells: int, z_range: tuple[float, float], bottom: str = "wall",
                  supg: str = "bulk", coupling: str = "auto",
                  picard: PicardOptions = PicardOptions(tol=1e-10),
-                 quadrature_degree: int = 4) -> None:
-        S, peclet, z_bot, z_top = _check_inputs(segregation, peclet, supg, z_range,
-                                                ("bulk", "off"))
+                 quadrature_degree: int = 4, mass: str = "lumped") -> None:
+        S, peclet, z_bot, z_top = _check_inputs(segregation, peclet, supg, z_range, ("bulk",))
+        require_choice("numerics.mass", mass, ("lumped", "consistent"))
         require_choice("numerics.coupling", coupling, COUPLINGS)
         require_choice("bottom", bottom, ("wall", "outflow"))
         self.kinematics, self.S, self.n = kinematics, S, S.shape[0]
@@ -426,6 +432,9 @@ class LayerSystem:
         A = matrix(steady[0])
         self.A = _to_bands(A, self.order)
         self.M = _to_bands(matrix(euler[0]) - A, self.order)
+        if mass == "lumped":  # the row sums on the diagonal: M 1 (hence continuity) unchanged
+            self.M = np.stack([np.zeros(self.N), _band_matvec(self.M, np.ones((self.N, 1)))[:, 0],
+                               np.zeros(self.N)])
         self.T_map = self._segregation_map(steady[1], data.seg, V)
         self.outflow_weights = self.A.sum(axis=0)  # column sums: 1^T A
         self.flux_weights = self.M.sum(axis=0)
@@ -497,6 +506,10 @@ class LayerSystem:
         out, _ = lapack.dgttrs(dl, d, du, du2, piv, E.T.reshape(-1, 1))
         return out.reshape(self.n, self.N).T
 
+    def violation(self, C: np.ndarray) -> float:
+        """How far the concentrations lie outside [0, 1]."""
+        return max(0.0, -float(C.min()), float(C.max()) - 1.0)
+
     def _converged(self, change: float, tol: float | None = None) -> bool:
         if not np.isfinite(change):
             raise StageFailure("non-finite iterate")
@@ -518,27 +531,35 @@ class LayerSystem:
         return lu, piv
 
     def _newton(self, a, beta, base, rhs, C):
-        """Simplified Newton: the LU of an earlier Jacobian is reused while it contracts fast."""
+        """Newton on all species at once. The LU of an earlier Jacobian (same ``a`` and
+        ``beta``: the stages of one step, or the steps of a fixed-step march) is reused while the
+        iteration contracts by at least 1/2 per iteration; otherwise the Jacobian is refreshed at
+        the current iterate (plain Newton). A stage fails after ``picard.max_iterations`` or once
+        fresh Jacobians stop contracting three times in a row."""
         kl, ku = self._newton_index[:2]
         lu = self._lu
-        if lu is not None and not (abs(beta / lu[2] - 1.0) < 0.25 and abs(a - lu[3]) < 0.05):
+        if lu is not None and (beta != lu[2] or a != lu[3]):
+            # reusing a factorisation with another mass or step factor would leave the linear,
+            # flux-budget part of G (and the sum-c part) unsolved by ~(a - a_lu) M dC
             lu = None
         fresh = lu is None
         if fresh:
             lu = (*self._jacobian(a, beta, base, C), beta, a)
             self._rate = 1.0
-        previous = None
+        previous, stalls = None, 0
         for k in range(1, self.picard.max_iterations + 1):
             D = base[:, :, None] + (beta * a) * self.segregation_bands(C @ self.S.T)
             G = _band_matvec(D, C) - rhs
             dC, _ = lapack.dgbtrs(lu[0], kl, ku, -G.ravel(), lu[1])
             change = float(np.abs(dC).max())
+            if not np.isfinite(change):
+                break
             C = C + dC.reshape(C.shape)
             rate = self._rate if previous is None else change / max(previous, 1e-300)
-            if (previous is not None and rate > 0.5) or not np.isfinite(change):
-                if fresh or not np.isfinite(change):
-                    self._lu = None
-                    raise StageFailure("Newton did not contract")
+            if previous is not None and rate > 0.5:  # slow: refresh the Jacobian here
+                stalls = stalls + 1 if fresh and rate > 1.0 else 0
+                if stalls == 3:
+                    break
                 lu, fresh, previous = (*self._jacobian(a, beta, base, C), beta, a), True, None
                 self._rate = 1.0
                 continue
@@ -621,7 +642,9 @@ def march_layer(
     coupling: str = "auto",
     picard: PicardOptions = PicardOptions(tol=1e-10),
     quadrature_degree: int = 4,
+    mass: str = "lumped",
     system: LayerSystem | None = None,
+    cells_field: str = "numerics.n_cells",
     on_step: Callable[[MarchStep], None] | None = None,
 ) -> LayerSolution:
     """March the steady layer equation in ``x~`` on a 1-D mesh in ``z~`` (eq. 2.14 / 3.9).
@@ -646,11 +669,13 @@ def march_layer(
         stations: x-positions the march lands on and records (exactly, not interpolated).
         record_steps: also record every accepted step (default: when ``stations`` is None).
         bottom: ``"wall"`` (zero total flux, eq. 2.15) or ``"outflow"`` (deposition ``(w.n) c``).
-        supg: ``"bulk"`` or ``"off"`` (see :class:`LayerSystem`).
+        supg: ``"bulk"`` (see :class:`LayerSystem`).
         coupling: species coupling of the stage solves (see :class:`LayerSystem`).
         picard: tolerance and iteration limit of the stage solves (Newton or Picard).
         quadrature_degree: quadrature degree of every integral.
+        mass: ``"lumped"`` or ``"consistent"`` streamwise-flux matrix (see :class:`LayerSystem`).
         system: a :class:`LayerSystem` built earlier with the same settings (reused as is).
+        cells_field: the setting of the cells across the layer, for error messages.
         on_step: called after every accepted step with the :class:`~femseg.marching.MarchStep`.
 
     Returns:
@@ -660,7 +685,7 @@ def march_layer(
         FemsegError: for bad input, a failed march, or a solution outside
             ``[-1e-3, 1 + 1e-3]`` (naming the setting to change, see :func:`bounds_error`).
     """
-    n_cells = require_int("numerics.n_cells", n_cells, 1)
+    n_cells = require_int(cells_field, n_cells, 1)
     control = MarchControl(scheme=scheme, dx=dx, tol=tol)
     x0, x_end = (float(v) for v in x_range)
     if not x_end > x0:
@@ -668,7 +693,7 @@ def march_layer(
     if system is None:
         system = LayerSystem(kinematics, segregation=segregation, peclet=peclet, n_cells=n_cells,
                              z_range=z_range, bottom=bottom, supg=supg, coupling=coupling,
-                             picard=picard, quadrature_degree=quadrature_degree)
+                             picard=picard, quadrature_degree=quadrature_degree, mass=mass)
     S, n, z = system.S, system.n, system.z
     # Newton's error need only be small against the step's error; sum c = 1 and the budgets are
     # exact after every Newton iteration, so nothing else depends on it
@@ -682,7 +707,7 @@ def march_layer(
 
     def failure(bounds):
         return bounds_error(bounds, pe_h=pe_h, cells=n_cells, need=need,
-                            cells_field="numerics.n_cells", scheme=scheme,
+                            cells_field=cells_field, scheme=scheme,
                             tol=tol if control.adaptive else None)
 
     C0 = _inlet_values(inlet, z, n)
@@ -716,8 +741,8 @@ def march_layer(
         report = march(system, C0, x_range=(x0, x_end), control=control, stations=record,
                        on_step=observe)
     except FemsegError as err:
-        if pe_h > 1.0 and err.field != "numerics.n_cells":
-            raise FemsegError("numerics.n_cells", f"{err} — with {n_cells} cells across the "
+        if pe_h > 1.0 and err.field != cells_field:
+            raise FemsegError(cells_field, f"{err} — with {n_cells} cells across the "
                               f"layer (segregation cell Peclet number {pe_h:.3g} > 1)",
                               f">= {max(need, 2 * n_cells)} cells across the layer") from None
         raise

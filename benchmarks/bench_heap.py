@@ -92,7 +92,8 @@ def main() -> None:
     ref = None
     if {"march", "2d", "2d200"} & set(args.parts):
         fine = [heap.march_heap(model, params(numerics=n).numerics)
-                for n in ({"n_z": 200, "dx": 0.005}, {"n_z": 400, "dx": 0.0025})]
+                for n in ({"n_z": 200, "dx": 0.005, "scheme": "euler"},
+                          {"n_z": 400, "dx": 0.0025, "scheme": "euler"})]
         (c1, p1), (c2, p2) = (observables(model, sol, x) for sol in fine)
         ref = (2.0 * c2 - c1, 2.0 * p2 - p1)
         say(f"Richardson reference: |f(400) - f(200)| = {np.abs(c2 - c1).max():.2e} (curve)")
@@ -137,7 +138,7 @@ def main() -> None:
         results["2d200"] = run_2d(200)
 
     if "species" in args.parts:
-        spatial = {"n_z": 100, "dx": 0.01}
+        spatial = {"n_z": 100, "dx": 0.01, "scheme": "cn"}
         p = params(mixture={"rule": "gauss", "n_nodes": 40}, numerics=spatial)
         m_ref = heap.build_model(p)
         sref = heap.march_heap(m_ref, p.numerics)

@@ -39,6 +39,7 @@ import dolfinx_solver  # noqa: F401  (must precede dolfinx)
 import femseg  # noqa: F401  (one BLAS thread per MPI rank; before NumPy)
 
 import argparse
+import itertools
 import subprocess
 import sys
 import time
@@ -46,91 +47,279 @@ import tomllib
 from pathlib import Path
 
 import numpy as np
-import scipy.sparse as sp
-from scipy.integrate import solve_ivp
 from scipy.interpolate import CubicSpline
 
-STATIONS = (0.1, 0.3, 0.5, 0.7, 1.0)
+from bench_mol_solver import STATIONS, MolChute, mol_inputs
+
 LEVELS = (1e-3, 1e-4, 1e-5)
 ROOT = Path(__file__).resolve().parents[1]
 
 
-# -- the method-of-lines solver ----------------------------------------------------------------
+# -- measurement helpers ---------------------------------------------------------------------
 
-class MolChute:
-    """Central finite volumes in z~ for eq. (2.14) on a chute (wall bottom), all species.
-
-    Args:
-        u, gamma: NumPy ``u~(z~)`` and ``gamma~(z~)``.
-        kappa: antisymmetric (n, n). peclet: Pe. n_cells: cells across the layer.
-    """
-
-    def __init__(self, u, gamma, kappa, peclet, n_cells):
-        self.n, self.N = kappa.shape[0], n_cells
-        self.h = 1.0 / n_cells
-        self.zc = (np.arange(n_cells) + 0.5) * self.h
-        self.u = u(self.zc)
-        self.gf = gamma(np.arange(1, n_cells) * self.h)  # interior faces
-        self.K, self.D = kappa, 1.0 / peclet
-        n, N = self.n, self.N
-        # node-major unknowns j n + i; Jacobian pattern: blocks (j, j +- 1) and (j, j)
-        j = np.arange(N)
-        rows, cols = [], []
-        for dj in (-1, 0, 1):
-            jj = j[(j + dj >= 0) & (j + dj < N)]
-            r = (jj[:, None, None] * n + np.arange(n)[None, :, None]) * np.ones((1, 1, n), int)
-            c = ((jj + dj)[:, None, None] * n + np.arange(n)[None, None, :]) * np.ones((1, n, 1),
-                                                                                     int)
-            rows.append(r.ravel())
-            cols.append(c.ravel())
-        self._rows, self._cols = np.concatenate(rows), np.concatenate(cols)
-
-    def inlet(self, fn, *, sub=64):
-        """Cell averages of ``fn(z) -> (n, len(z))`` (midpoint rule with ``sub`` points a cell)."""
-        t = (np.arange(sub) + 0.5) / sub
-        z = (np.arange(self.N)[:, None] + t[None, :]).ravel() * self.h
-        return np.asarray(fn(z)).reshape(self.n, self.N, sub).mean(axis=2).T.ravel()
-
-    def _faces(self, C):
-        cf = 0.5 * (C[1:] + C[:-1])  # (N-1, n)
-        sf = cf @ self.K.T
-        F = self.gf[:, None] * cf * sf - self.D * (C[1:] - C[:-1]) / self.h
-        return cf, sf, F
-
-    def rhs(self, x, y):
-        C = y.reshape(self.N, self.n)
-        _, _, F = self._faces(C)
-        div = np.zeros_like(C)
-        div[:-1] += F
-        div[1:] -= F
-        return (-div / (self.h * self.u[:, None])).ravel()
-
-    def jac(self, x, y):
-        n, N, h = self.n, self.N, self.h
-        C = y.reshape(N, n)
-        cf, sf, _ = self._faces(C)
-        eye = np.eye(n)
-        # dF_f,i / dc_(left or right),k = gamma (d_ik s_i + c_i K_ik)/2 -/+ D/h d_ik
-        dadv = 0.5 * self.gf[:, None, None] * (eye[None] * sf[:, :, None]
-                                              + cf[:, :, None] * self.K[None])
-        dL = dadv + (self.D / h) * eye[None]  # w.r.t. the left cell j
-        dR = dadv - (self.D / h) * eye[None]  # w.r.t. the right cell j + 1
-        # row j: -(F_j+1/2 - F_j-1/2)/(h u_j); face j lies between cells j and j + 1
-        diag = np.zeros((N, n, n))
-        diag[:-1] += dL
-        diag[1:] -= dR
-        scale = -1.0 / (h * self.u)[:, None, None]
-        blocks = [-dL * scale[1:], diag * scale, dR * scale[:-1]]
-        data = np.concatenate([b.ravel() for b in blocks])
-        return sp.csc_matrix((data, (self._rows, self._cols)), shape=(N * n, N * n))
-
-    def solve(self, c_in, *, tol, x_end=1.0, stations=STATIONS):
-        """Profiles (len(stations), N, n) and the number of right-hand-side evaluations."""
-        sol = solve_ivp(self.rhs, (0.0, x_end), c_in, method="BDF", t_eval=stations,
-                        jac=self.jac, rtol=tol, atol=tol)
-        if not sol.success:
-            raise RuntimeError(sol.message)
-        return sol.y.T.reshape(len(stations), self.N, self.n), sol
+def cpu(fn, repeat):
+    """``(fn(), best CPU seconds of this process over repeat calls)`` (wall time on a quiet
+    machine: BLAS runs one thread per process)."""
+    best, value = np.inf, None
+    for _ in range(repeat):
+        t0 = time.process_time()
+        value = fn()
+        best = min(best, time.process_time() - t0)
+    return value, best
 
 
-# -- cases -------------------------------------------------------------------------------------
+def error_to(ref, z, c):
+    """max |c - c_ref| over the stations, species and the method's own depths ``z``."""
+    splines = [CubicSpline(ref["z"], ref["c"][k]) for k in range(len(STATIONS))]
+    return float(max(np.abs(c[k] - splines[k](z)).max() for k in range(len(STATIONS))))
+
+
+def front(points):
+    """Pareto front of ``(time, error, label)``: each point faster than any more accurate one."""
+    out, best = [], np.inf
+    for t, e, label in sorted(points):
+        if e < best:
+            out.append((t, e, label))
+            best = e
+    return out
+
+
+def time_at(points, level):
+    """Solve time at error ``level`` on the front (log-log interpolation), or None."""
+    pts = front(points)
+    for (t0, e0, _), (t1, e1, _) in itertools.pairwise(pts):
+        if e1 <= level <= e0:
+            w = np.log(level / e0) / np.log(e1 / e0)
+            return float(np.exp(np.log(t0) + w * np.log(t1 / t0)))
+    return pts[0][0] if pts and pts[0][1] <= level else None
+
+
+def error_at(points, budget):
+    """Error reached within solve time ``budget`` on the front (log-log interpolation)."""
+    pts = front(points)
+    if not pts or pts[0][0] > budget:
+        return None
+    for (t0, e0, _), (t1, e1, _) in itertools.pairwise(pts):
+        if t0 <= budget <= t1:
+            w = np.log(budget / t0) / np.log(t1 / t0)
+            return float(np.exp(np.log(e0) + w * np.log(e1 / e0)))
+    return pts[-1][1]
+
+
+# -- the chute cases ---------------------------------------------------------------------------
+
+def chute_case(name):
+    from femseg.config import validate
+    from femseg.scenes import chute
+
+    raw = {} if name == "fig24" else {
+        "mixture": {"sizes": [1.0, 2.0, 3.0]}, "flow": {"Pe": 1000.0},
+        "inlet": {"kind": "inverted"}, "profile": {"kind": "linear"}}
+    case = chute.make_case(validate(raw, chute.SCHEMA))
+    case.name = name
+    check_inputs(case)
+    return case
+
+
+def run_femseg(case, n, tol, *, system=None):
+    """One femseg march: ``(z, profiles at STATIONS, march report)``."""
+    from femseg.scenes.layer import march_layer
+
+    sol = march_layer(case.kinematics, segregation=case.kappa, peclet=case.Pe, inlet=case.inlet,
+                      n_cells=n, tol=tol, stations=STATIONS, system=system)
+    return sol.z, sol.c, sol
+
+
+def femseg_system(case, n):
+    from femseg.scenes.layer import LayerSystem
+
+    return LayerSystem(case.kinematics, segregation=case.kappa, peclet=case.Pe, n_cells=n,
+                       z_range=(0.0, 1.0))
+
+
+def run_mol(case, n, tol):
+    """One MOL solve: ``(cell centres, profiles at STATIONS, solve_ivp result)``; the inputs are
+    the MOL script's own (checked against femseg's case in :func:`check_inputs`)."""
+    u, gamma, kappa, peclet, inlet = mol_inputs(case.name)
+    mol = MolChute(u, gamma, kappa, peclet, n)
+    c, sol = mol.solve(mol.inlet(inlet), tol=tol)
+    return mol.zc, c, sol
+
+
+def check_inputs(case):
+    """The MOL script computes kappa, Pe, u~ and the inlet itself; they must be femseg's."""
+    u, gamma, kappa, peclet, inlet = mol_inputs(case.name)
+    z = np.linspace(0.0, 1.0, 101)
+    assert np.allclose(kappa, case.kappa) and np.isclose(peclet, case.Pe)
+    assert np.allclose(u(z), case.profile.streamwise(z))
+    assert np.allclose(gamma(z[:-1]), case.profile.shear(z[:-1]))
+    assert np.allclose(inlet(z), case.inlet(z))
+
+
+def sweep(case, ref, grid, repeat, say):
+    """Time and error of both methods on every (cells, tol) pair; failures are recorded."""
+    from femseg.errors import FemsegError
+
+    rows = {"femseg": [], "mol": []}
+    for n, tol in grid:
+        system, setup = cpu(lambda n=n: femseg_system(case, n), 1)
+        try:
+            (z, c, sol), t = cpu(lambda n=n, tol=tol, system=system: run_femseg(
+                case, n, tol, system=system), repeat)
+            e = error_to(ref, z, c)
+            rows["femseg"].append((t, e, f"{n}:{tol:g}"))
+            say(f"  femseg {n:5d} cells tol {tol:7.0e}: err {e:.2e}  solve {t:6.3f} s  "
+                f"(operators {setup:.3f} s)  steps {sol.march.steps} (+{sol.march.rejected} "
+                f"rejected)  bounds [{sol.bounds[0]:.1e}, {sol.bounds[1]:.6f}]")
+        except FemsegError as err:
+            say(f"  femseg {n:5d} cells tol {tol:7.0e}: refused: {err}")
+        try:
+            (z, c, sol), t = cpu(lambda n=n, tol=tol: run_mol(case, n, tol), repeat)
+            e = error_to(ref, z, c)
+            rows["mol"].append((t, e, f"{n}:{tol:g}"))
+            say(f"  MOL    {n:5d} cells tol {tol:7.0e}: err {e:.2e}  solve {t:6.3f} s  "
+                f"nfev {sol.nfev} nlu {sol.nlu}  bounds [{c.min():.1e}, {c.max():.6f}]")
+        except RuntimeError as err:
+            say(f"  MOL    {n:5d} cells tol {tol:7.0e}: failed: {err}")
+    return rows
+
+
+def reference(case, n, tol, say):
+    """The converged reference: a femseg march (checked against the MOL at the same cells)."""
+    (z, c, sol), t = cpu(lambda: run_femseg(case, n, tol), 1)
+    say(f"  reference: femseg {n} cells, tol {tol:g}: {t:.1f} s, {sol.march.steps} steps")
+    return {"z": z, "c": c}
+
+
+def whole_process(method, case_name, n, tol):
+    """Wall seconds of a fresh Python that imports, builds and runs one solve (JIT cache warm):
+    the MOL script imports SciPy only (``bench_mol_solver.py``), femseg's imports femseg."""
+    script = "bench_mol_solver.py" if method == "mol" else "bench_mol.py"
+    cmd = [sys.executable, str(Path(__file__).resolve().parent / script), "--single", method,
+           case_name, str(n), str(tol)]
+    t0 = time.perf_counter()
+    subprocess.run(cmd, check=True, capture_output=True)
+    return time.perf_counter() - t0
+
+
+def single(case_name, n, tol):
+    """What a femseg user's script does once (the whole-process measurement)."""
+    run_femseg(chute_case(case_name), n, tol)
+
+
+def fig24(args, say):
+    case = chute_case("fig24")
+    cells = (50, 100, 200, 400, 800) if args.quick else (50, 100, 200, 400, 800, 1600)
+    tols = (1e-3, 1e-4, 1e-5, 1e-6) if args.quick else (1e-3, 3e-4, 1e-4, 3e-5, 1e-5, 3e-6, 1e-6)
+    say("## fig. 2.4 chute: Bagnold beta = 1.37, Pe = 29, mixed inlet")
+    ref = reference(case, 1600 if args.quick else 3200, 1e-8 if args.quick else 1e-9, say)
+    rows = sweep(case, ref, [(n, t) for n in cells for t in tols], args.repeat, say)
+    table = ["| error | femseg solve s (cells:tol) | MOL solve s (cells:tol) | femseg / MOL |",
+             "|---|---|---|---|"]
+    for level in LEVELS:
+        tf, tm = time_at(rows["femseg"], level), time_at(rows["mol"], level)
+        pick = lambda r, t: min((abs(np.log(p[0] / t)), p[2]) for p in front(r))[1] if t else "-"
+        ratio = f"{tf / tm:.2f}" if tf and tm else "-"
+        table.append(f"| {level:.0e} | {tf or float('nan'):.3f} ({pick(rows['femseg'], tf)}) | "
+                     f"{tm or float('nan'):.3f} ({pick(rows['mol'], tm)}) | {ratio} |")
+    say("\n".join(table))
+    # whole processes at the configurations closest to 1e-4 on each front
+    best = {m: min(front(r), key=lambda p: abs(np.log(p[1] / 1e-4))) for m, r in rows.items()}
+    walls = {m: whole_process(m, "fig24", *map(float, p[2].split(":"))) for m, p in best.items()}
+    say(f"whole process at error ~1e-4: femseg {walls['femseg']:.2f} s "
+        f"({best['femseg'][2]}, err {best['femseg'][1]:.1e}), MOL {walls['mol']:.2f} s "
+        f"({best['mol'][2]}, err {best['mol'][1]:.1e}): ratio "
+        f"{walls['femseg'] / walls['mol']:.2f}")
+
+
+def inverted(args, say):
+    case = chute_case("inverted")
+    say("## inverted inlet (eq. 2.21), linear profile, Pe = 1000, sizes 1, 2, 3 mm")
+    ref = reference(case, 3200 if args.quick else 6400, 1e-7 if args.quick else 3e-8, say)
+    grid = ([(800, 1e-5), (1600, 1e-5), (1600, 1e-6)] if args.quick else
+            [(n, t) for n in (800, 1600, 3200) for t in (1e-4, 1e-5, 1e-6)])
+    rows = sweep(case, ref, grid, args.repeat, say)
+    table = ["| MOL (cells:tol) | MOL error | MOL solve s | femseg error at that time |",
+             "|---|---|---|---|"]
+    for t, e, label in front(rows["mol"]):
+        ef = error_at(rows["femseg"], t)
+        table.append(f"| {label} | {e:.2e} | {t:.2f} | "
+                     f"{'-' if ef is None else f'{ef:.2e}'} |")
+    say("\n".join(table))
+
+
+# -- the heap ----------------------------------------------------------------------------------
+
+def heap(args, say):
+    from femseg.config import validate
+    from femseg.scenes import heap as heap_scene
+
+    raw = tomllib.loads((ROOT / "demos" / "heap_lognormal.toml").read_text())
+    raw.pop("scene")
+    raw.pop("outputs", None)
+
+    def params(**numerics):
+        table = {**raw, "numerics": {**raw["numerics"], "path": "march", **numerics}}
+        return validate(table, heap_scene.SCHEMA)
+
+    model = heap_scene.build_model(params())
+    say(f"## 50-species heap march (demos/heap_lognormal.toml): {model.n} species, "
+        f"Pe = {model.Pe:.2f}")
+    def observables(sol):
+        mean = (sol.c_bottom @ model.a) / sol.c_bottom.sum(axis=1)
+        dist = heap_scene.deposited_distributions(model, sol)
+        return sol.x_bottom, mean, np.array([dist[t] for t in heap_scene.THIRDS])
+
+    ref_n = 400 if args.quick else 800
+    (ref, t_ref) = cpu(lambda: heap_scene.march_heap(model, params(
+        n_z=ref_n, scheme="esdirk4", tol=1e-8, dx=0.005).numerics), 1)
+    rx, rmean, rpdf = observables(ref)
+    peak = heap_scene.deposited_distributions(model, ref)["feed"].max()
+    say(f"  reference: esdirk4, {ref_n} cells, tol 1e-8, dx <= 0.005: {t_ref:.1f} s")
+
+    def errors(sol):
+        xs, mean, pdf = observables(sol)
+        d = np.abs(mean - np.interp(xs, rx, rmean))
+        return float(d.max()), float(np.sqrt(np.mean(d[xs >= 0.01] ** 2))), \
+            float(np.abs(pdf - rpdf).max() / peak)
+
+    demo = dict(n_z=200, scheme="cn", dx=0.005)
+    runs = [("demo settings today (cn, 200 cells, dx 0.005)", demo)]
+    runs += [(f"esdirk4, {n} cells, tol {tol:g}", dict(n_z=n, scheme="esdirk4", tol=tol))
+             for n, tol in ((200, 1e-4), (200, 1e-5), (150, 1e-4), (100, 1e-4))]
+    table = ["| settings | solve s | curve max err | curve RMS err | pdf err | steps |",
+             "|---|---|---|---|---|---|"]
+    for label, numerics in runs:
+        sol, t = cpu(lambda n=numerics: heap_scene.march_heap(model, params(**n).numerics),
+                     args.repeat)
+        e = errors(sol)
+        table.append(f"| {label} | {t:.2f} | {e[0]:.2e} | {e[1]:.2e} | {e[2]:.2e} | "
+                     f"{sol.stats['march']['steps']} |")
+        say(table[-1])
+    say("\n".join(table))
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="fewer settings, coarser references")
+    parser.add_argument("--cases", nargs="+", default=["fig24", "inverted", "heap"],
+                        choices=("fig24", "inverted", "heap"))
+    parser.add_argument("--repeat", type=int, default=None, help="timings: best of this many")
+    parser.add_argument("--single", nargs=4, metavar=("METHOD", "CASE", "CELLS", "TOL"),
+                        help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    if args.single:
+        _, case_name, n, tol = args.single
+        single(case_name, int(float(n)), float(tol))
+        return
+    args.repeat = args.repeat or (1 if args.quick else 3)
+
+    def say(text):
+        print(text, flush=True)
+
+    for name in args.cases:
+        {"fig24": fig24, "inverted": inverted, "heap": heap}[name](args, say)
+
+
+if __name__ == "__main__":
+    main()

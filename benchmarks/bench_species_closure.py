@@ -1,15 +1,16 @@
-"""Benchmark: sum c = 1 closure (all n species vs n - 1) and the cost of Picard per species.
+"""Benchmark: how the species of a march stage are coupled — Newton or Picard — by species count.
 
-Case: the fig. 2.4 chute (sizes 2, 3.2, 5 mm, q = 3400 mm^2/s, delta = 22 mm, D = 5.1 mm^2/s,
-relaxed Bagnold beta = 1.37, Pe = 28.9), well-mixed inlet, marched in x~ on a 1-D z~ mesh to
-x~ = 0.7 with backward Euler steps dx = 0.005.
+Case: the fig. 2.4 chute (q = 3400 mm^2/s, delta = 22 mm, D = 5.1 mm^2/s, relaxed Bagnold
+beta = 1.37) with n equally spaced sizes in [2, 5] mm, a mixed inlet, 200 cells, the adaptive
+ESDIRK4 march to x~ = 1 at tol 1e-4. Each stage of the march solves all species either
 
-1. Closure: profiles at x~ = 0.7 with ``closure="all"`` and ``"eliminate"`` against a reference
-   (all species, 1600 cells, same dx so only the z-discretisation differs); max error per species
-   and the sum-c drift.
-2. Picard cost: n equally spaced sizes in [2, 5] mm; wall time of the march, Picard iterations per
-   x-step and time per species solve — the cost of the lagged-w_p Picard iteration is linear in n,
-   whereas a Newton step would couple all n species in one (n N) x (n N) system.
+* ``coupling="newton"``: one Newton iteration on all n species at once (node-major banded LU of
+  bandwidth 2n - 1: its cost grows like n^3 per node), or
+* ``coupling="picard"``: Picard sweeps with the segregation sums lagged, every species' tridiagonal
+  system in one LAPACK call (linear in n per sweep, but more sweeps).
+
+The crossover sets ``femseg.scenes.layer.NEWTON_MAX_SPECIES`` (``coupling="auto"``). Times are
+CPU seconds of one warm march (best of 3); the operators are assembled once per species count.
 
 Run:  .venv/bin/python benchmarks/bench_species_closure.py
 """
@@ -20,70 +21,41 @@ import femseg  # noqa: F401  (one BLAS thread per MPI rank; before NumPy)
 import time
 
 import numpy as np
-import ufl
-from dolfinx import fem, mesh
-from mpi4py import MPI
 
-from femseg.forms.transport import TransportTerms
-from femseg.marching import march
-from femseg.species import PicardOptions, SpeciesSystem
+from femseg.kinematics.chute import make_chute_profile
+from femseg.scenes.layer import NEWTON_MAX_SPECIES, LayerKinematics, LayerSystem, march_layer
 
-BETA, Q, DELTA, D = 1.37, 3400.0, 22.0, 5.1
-X_END, DX = 0.7, 0.005
+Q, DELTA, D = 3400.0, 22.0, 5.1
 
 
-def run(sizes, n_cells, *, closure="all", dx=DX):
-    comm = MPI.COMM_SELF
-    msh = mesh.create_interval(comm, n_cells, [0.0, 1.0])
-    V = fem.functionspace(msh, ("Lagrange", 1))
-    z = V.tabulate_dof_coordinates()[:, 0]
-    u = fem.Function(V)
-    u.x.array[:] = (BETA + 1) / (2 * BETA) * (1 - (1 - z) ** BETA)
-    g = fem.Function(V)
-    g.x.array[:] = (BETA + 1) / 2 * (1 - z) ** (BETA - 1)
-    a = np.asarray(sizes, float)
+def case(n):
+    a = np.linspace(2.0, 5.0, n)
     S = 0.26 * np.minimum.outer(a, a) * np.log(a[:, None] / a[None, :])
-    kappa = S / S[-1, 0]
-    pe = 2 * Q * S[-1, 0] / (DELTA * D)
-    terms = TransportTerms(
-        velocity=ufl.as_vector([0.0]), shear_rate=g, normal=ufl.as_vector([1.0]), supg="bulk",
-        diffusivity=fem.Constant(msh, 1.0 / pe), dx=ufl.dx(domain=msh), ds=ufl.ds(domain=msh),
-    )
-    system = SpeciesSystem(
-        V, terms, segregation=kappa, scheme="euler", dt=fem.Constant(msh, dx), mass=u, mass_old=u,
-        picard=PicardOptions(tol=1e-10), closure=closure,
-    )
-    system.set_state(np.full((system.n_local, a.size), 1.0 / a.size))
-    t0 = time.perf_counter()
-    march(system, stations=np.linspace(0.0, X_END, round(X_END / dx) + 1),
-          set_station=lambda x_new, x_old: None)
-    elapsed = time.perf_counter() - t0
-    order = np.argsort(z)
-    return z[order], system.C[order], elapsed, system
+    return S / S[-1, 0], 2 * Q * S[-1, 0] / (DELTA * D)
 
 
 def main():
-    sizes = [2.0, 3.2, 5.0]
-    z_ref, c_ref, _, _ = run(sizes, 1600)
-    print("## Closure: all n species vs n - 1 (fig. 2.4 chute, x~ = 0.7, dx = 0.005)\n")
-    print("| cells | closure | max err small | max err medium | max err large | sum-c drift "
-          "| time (s) |")
-    print("|---|---|---|---|---|---|---|")
-    for n_cells in (50, 100, 200):
-        for closure in ("all", "eliminate"):
-            z, c, t, system = run(sizes, n_cells, closure=closure)
-            ref = np.column_stack([np.interp(z, z_ref, c_ref[:, i]) for i in range(3)])
-            err = np.abs(c - ref).max(axis=0)
-            print(f"| {n_cells} | {closure} | {err[0]:.2e} | {err[1]:.2e} | {err[2]:.2e} | "
-                  f"{system.sum_drift():.1e} | {t:.2f} |")
-    print("\n## Picard cost vs number of species (200 cells, 140 x-steps)\n")
-    print("| species | march time (s) | Picard its / step | linear solves | time per solve (ms) |")
-    print("|---|---|---|---|---|")
-    for n in (3, 10, 25, 50):
-        _, _, t, system = run(np.linspace(2.0, 5.0, n), 200)
-        solves = sum(system.iterations) * n
-        print(f"| {n} | {t:.2f} | {np.mean(system.iterations):.2f} | {solves} | "
-              f"{1e3 * t / solves:.3f} |")
+    kin = LayerKinematics(u=make_chute_profile("bagnold", beta=1.37).streamwise)
+    print(f"coupling=\"auto\" takes Newton up to {NEWTON_MAX_SPECIES} species\n")
+    print("| species | Newton CPU s | Newton its | Picard CPU s | Picard its | faster |")
+    print("|---|---|---|---|---|---|")
+    for n in (2, 3, 4, 6, 8, 12, 16, 20, 50):
+        kappa, pe = case(n)
+        row = {}
+        for coupling in ("newton", "picard"):
+            system = LayerSystem(kin, segregation=kappa, peclet=pe, n_cells=200,
+                                 z_range=(0.0, 1.0), coupling=coupling)
+            best = np.inf
+            for _ in range(3):
+                t0 = time.process_time()
+                sol = march_layer(kin, segregation=kappa, peclet=pe, n_cells=200, tol=1e-4,
+                                  inlet=lambda z, n=n: np.full((n, np.size(z)), 1.0 / n),
+                                  stations=[1.0], system=system)
+                best = min(best, time.process_time() - t0)
+            row[coupling] = (best, int(sum(sol.picard_iterations)))
+        faster = "Newton" if row["newton"][0] < row["picard"][0] else "Picard"
+        print(f"| {n} | {row['newton'][0]:.3f} | {row['newton'][1]} | {row['picard'][0]:.3f} | "
+              f"{row['picard'][1]} | {faster} |", flush=True)
 
 
 if __name__ == "__main__":

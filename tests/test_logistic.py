@@ -1,4 +1,4 @@
-"""Fully developed bidisperse column: the analytic logistic profile (eqs. 2.15, 3.7).
+"""Fully developed bidisperse columns: the analytic logistic profiles (eqs. 2.15, 3.7).
 
 In a fully developed layer (no streamwise variation: eq. 2.14 reduces to eq. 2.15, or eq. 3.4
 to eq. 3.7 for a discrete mixture) with a linear velocity profile, i.e. a uniform shear rate
@@ -30,7 +30,12 @@ import ufl
 from dolfinx import fem, mesh
 from mpi4py import MPI
 
+from scipy.integrate import quad
+from scipy.optimize import brentq
+
 from femseg.forms.transport import TransportTerms
+from femseg.kinematics.chute import make_chute_profile
+from femseg.scenes.layer import LayerKinematics, march_layer
 from femseg.species import PicardOptions, SpeciesSystem
 
 PECLET = 10.0
@@ -109,3 +114,53 @@ def test_logistic_profile_and_rate():
     rates = np.log2(np.array(errors[:-1]) / np.array(errors[1:]))
     assert errors[-1] <= 1e-4
     assert np.all((rates >= 1.85) & (rates <= 2.15)), (errors, rates)
+
+
+# -- fully developed chute flow, any profile: logistic in u~ (derived in the docstring below) -----
+
+def logistic_in_u_shift(profile, peclet: float, cbar: float) -> float:
+    """``ln A`` of ``c_s = 1/(1 + A e^(Pe u~))`` carrying the inlet's streamwise flux.
+
+    Fully developed (d/dx~ = 0) bidisperse chute flow, species 0 small (kappa_sl = -1):
+    eq. (2.14) integrates once with zero total flux at the walls (eq. 2.15) to
+    ``-gamma~ c_s (1 - c_s) = (1/Pe) dc_s/dz~``. With ``gamma~ = du~/dz~`` this is
+    ``dc_s/du~ = -Pe c_s (1 - c_s)``: the logistic profile in ``u~`` (not in z~) for *every*
+    velocity profile, ``c_s = 1/(1 + A e^(Pe u~))``. The march conserves the streamwise flux of
+    each species, so A follows from ``int_0^1 u~ c_s dz~ = cbar int_0^1 u~ dz~ = cbar/2``.
+    """
+    def flux(log_a: float) -> float:
+        return quad(lambda z: profile.streamwise(z) / (1.0 + np.exp(log_a + peclet
+                                                                    * profile.streamwise(z))),
+                    0.0, 1.0, limit=200)[0] - 0.5 * cbar
+    return brentq(flux, -80.0, 80.0)
+
+
+@pytest.mark.parametrize("name, params", [("linear", {}), ("bagnold", {"beta": 1.37}),
+                                          ("exponential", {"slip": 0.1})])
+def test_fully_developed_march_is_logistic_in_u_at_second_order(name, params):
+    """The march converges to the logistic-in-u~ profile at rate 2 in the max norm, free-surface
+    node included (Pe = 10, cbar = 1/2, 25/50/100 cells, x~ = 20, tol 1e-8).
+
+    The shear rate in the forms is the derivative of the interpolated velocity, so each cell
+    carries the exact integral of du~/dz~; with the relaxed Bagnold profile's nodal
+    (1 - z~)^0.37 the last cell carried only beta/2 of it and the surface node converged at
+    rate 1.3 (issue 13). Measured: max errors 5.99e-4, 1.48e-4, 3.70e-5 (Bagnold), surface node
+    3.79e-4, 9.65e-5, 2.44e-5.
+    """
+    profile = make_chute_profile(name, **params)
+    log_a = logistic_in_u_shift(profile, PECLET, CBAR)
+    errors, surface = [], []
+    for n in (25, 50, 100):
+        sol = march_layer(LayerKinematics(u=profile.streamwise),
+                          segregation=np.array([[0.0, -1.0], [1.0, 0.0]]), peclet=PECLET,
+                          inlet=lambda z: np.full((2, np.size(z)), CBAR), n_cells=n,
+                          x_range=(0.0, 20.0), stations=[20.0], tol=1e-8)
+        exact = 1.0 / (1.0 + np.exp(log_a + PECLET * profile.streamwise(sol.z)))
+        error = np.abs(sol.c[-1][:, 0] - exact)
+        errors.append(error.max())
+        surface.append(error[-1])
+        assert sol.sum_drift < 1e-12 and np.all(sol.conservation_error < 1e-11)
+    for e in (errors, surface):
+        rates = np.log2(np.array(e[:-1]) / np.array(e[1:]))
+        assert np.all((rates > 1.9) & (rates < 2.1)), (e, rates)
+    assert errors[-1] < 2.5e-4

@@ -56,10 +56,10 @@ import dolfinx_solver  # noqa: F401  (must precede dolfinx)
 
 import math
 from collections.abc import Callable
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 
 import numpy as np
-import scipy.linalg.lapack as lapack
+from scipy.linalg import lapack
 import scipy.sparse as sp
 import ufl
 from dolfinx import fem, mesh
@@ -90,7 +90,7 @@ BOUNDS_TOLERANCE = 1e-3
 
 COUPLINGS = ("auto", "newton", "picard")
 NEWTON_KAPPA = 0.1
-NEWTON_MAX_SPECIES = 6
+NEWTON_MAX_SPECIES = 16
 """``coupling="auto"``: coupled Newton up to this many species, Picard sweeps above (measured)."""
 
 _BOTTOM, _TOP, _INLET, _OUTLET = 1, 2, 3, 4

@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import dolfinx_solver  # noqa: F401  (must precede dolfinx)
 
-import json
 import time
 from typing import Any
 
@@ -32,11 +31,12 @@ from dolfinx import fem, mesh
 from mpi4py import MPI
 
 from femseg import groups
-from femseg.config import OUTPUTS, Field, Params, Section, register_schema, to_jsonable
+from femseg.config import OUTPUTS, Field, Params, Section, register_schema
 from femseg.errors import FemsegError
 from femseg.kinematics.chute import ChuteProfile, make_chute_profile
-from femseg.output import FieldWriter, OutputDir, Summary, new_figure, plot_field, rgb_composite
+from femseg.output import FieldWriter, OutputDir, new_figure, plot_field, rgb_composite
 from femseg.marching import SCHEMES
+from femseg.scenes.base import SceneRun
 from femseg.scenes.layer import (
     COUPLINGS, LayerKinematics, LayerSolution, march_layer, solve_layer_2d,
 )
@@ -506,48 +506,47 @@ def _diagnostics(sol: LayerSolution) -> dict[str, Any]:
 
 def run(config: Params, out: OutputDir, *, comm: MPI.Comm = MPI.COMM_WORLD, quiet: bool = False,
         resume: bool = False) -> dict:
-    """Run one chute scene and write its outputs (scene contract, see :mod:`femseg.run`).
+    """Run one chute scene and write its outputs (:class:`~femseg.scenes.base.SceneRun`).
 
-    ``resume`` returns the summary of a completed earlier run in ``out`` without recomputing
-    (a steady chute has no intermediate state worth resuming).
+    Checks: concentrations within [-1e-3, 1 + 1e-3] on every path (the solvers refuse worse
+    already, naming the setting), sum-c drift <= 1e-8, streamwise-flux budget <= 1e-8.
+    ``resume`` returns the summary of a completed earlier run in ``out`` without recomputing (a
+    steady chute has no intermediate state worth resuming).
     """
-    if resume and comm.rank == 0 and out.file("summary.json").is_file():
-        previous = json.loads(out.file("summary.json").read_text())
-    else:
-        previous = None
-    previous = comm.bcast(previous, root=0)
-    if previous is not None and previous.get("status") == "complete":
-        return previous
-
-    start = time.perf_counter()
-    with Summary(out) as summary:
-        summary.set(scene="chute", inputs=to_jsonable(config))
+    with SceneRun("chute", config, out, comm=comm, quiet=quiet, resume=resume) as run:
+        if run.finished:
+            return run.data
         case = make_case(config)
-        summary.set(groups=case.groups_summary(), species={
+        start = time.perf_counter()
+        run.start(groups=case.groups_summary(), species={
             "sizes_mm": case.sizes, "large": case.large, "medium": case.medium,
             "small": case.small, "inlet": config.inlet.kind})
-        summary.flush()
         sols = solve(case, comm=comm)
         main = sols.get("march", sols.get("2d"))
-        summary.set(path=config.numerics["path"],
-                    paths={k: _diagnostics(v) for k, v in sols.items()},
-                    **_diagnostics(main))
+        run.summary.set(path=config.numerics["path"],
+                        paths={k: _diagnostics(v) for k, v in sols.items()}, **_diagnostics(main))
         if len(sols) == 2:
-            summary.set(march_vs_2d=path_difference(sols))
+            run.summary.set(march_vs_2d=path_difference(sols))
         outputs = config.outputs
         if outputs.profiles:
             _write_profiles(out, case, main)
         if outputs.fields:
-            out_np = {"x": main.x, "z": main.z, "c": main.c, "sizes_mm": case.sizes}
             if comm.rank == 0:
-                np.savez(out.file("field.npz"), **out_np)
+                np.savez(out.file("field.npz"), x=main.x, z=main.z, c=main.c,
+                         sizes_mm=case.sizes)
             _write_fields(out, case, main, comm)
         if outputs.figures:
             _write_figures(out, case, main)
-        summary.set(run_time_s=time.perf_counter() - start)
-    comm.barrier()  # rank 0 writes the files: they are complete on every rank's return
+        paths = list(sols.values())
+        run.check_bounds(min(s.bounds[0] for s in paths), max(s.bounds[1] for s in paths),
+                         hint="refine numerics.n_cells (march) or numerics.nx / nz (2-D)")
+        run.check_sum(max(s.sum_drift for s in paths), tol=1e-8,
+                      hint="tighten numerics.picard_tol")
+        run.check("budget", value=max(float(np.max(s.conservation_error)) for s in paths),
+                  limit=1e-8, hint="tighten numerics.picard_tol")
+        run.complete(run_time_s=time.perf_counter() - start)
     if not quiet and comm.rank == 0:
         print(f"chute: Pe = {case.Pe:.4g}, {main.path} path, "
               f"conservation error {float(np.max(main.conservation_error)):.1e}, "
               f"c in [{main.bounds[0]:.3g}, {main.bounds[1]:.3g}]")
-    return summary.data
+    return run.data

@@ -73,15 +73,14 @@ from mpi4py import MPI
 from scipy.interpolate import PchipInterpolator
 
 from femseg import groups
-from femseg.config import (
-    OUTPUTS, TABLE, Field, Params, Section, register_schema, to_jsonable, validate,
-)
+from femseg.config import OUTPUTS, TABLE, Field, Params, Section, register_schema, validate
 from femseg.errors import FemsegError
 from femseg.kinematics.heap import HEAP_K_DEFAULT, BoundedHeapKinematics
 from femseg.mixture import Distribution, Mixture
-from femseg.output import FieldWriter, OutputDir, Summary, new_figure, plot_field
+from femseg.output import FieldWriter, OutputDir, new_figure, plot_field
 from femseg.marching import SCHEMES
 from femseg.progress import Progress
+from femseg.scenes.base import SceneRun
 from femseg.scenes.layer import (
     COUPLINGS, LayerKinematics, LayerSolution, march_layer, solve_layer_2d,
 )
@@ -552,66 +551,59 @@ def _write_comparison_figures(model: HeapModel, sols: list[HeapSolution], out: O
     out.save_figure("deposited.png", fig)
 
 
-def _march_reporting(model: HeapModel, numerics: Params, summary: Summary, *, comm: MPI.Comm,
-                     quiet: bool) -> HeapSolution:
-    """March with a progress bar over x~, rewriting ``summary.json`` every tenth of the heap."""
-    tenth = [0]
-
-    def flush(k: int, x: float, c_bottom: np.ndarray) -> None:
-        if int(10 * x / numerics.x_end) > tenth[0]:
-            tenth[0] = int(10 * x / numerics.x_end)
-            summary.set(progress={"path": "march", "x": x, "steps": k})
-            summary.flush()
-
-    with Progress(1000, comm=comm, enabled=False if quiet else None, label="heap march") as bar:
-        return march_heap(model, numerics, on_station=flush, progress=bar)
+def _march_reporting(model: HeapModel, numerics: Params, run: SceneRun) -> HeapSolution:
+    """March with a progress bar over x~ (the run's heartbeat rewrites ``summary.json``)."""
+    bar = run.progress(1000, label="heap march")
+    with bar:
+        return march_heap(model, numerics, progress=bar)
 
 
 def run(config: Mapping[str, Any], out: OutputDir, *, comm: MPI.Comm, quiet: bool = False,
         resume: bool = False) -> dict[str, Any]:
-    """Run the bounded-heap scene and write its outputs into ``out``.
+    """Run the bounded-heap scene and write its outputs into ``out`` (:class:`SceneRun`).
+
+    Checks: concentrations within [-1e-3, 1 + 1e-3] on every path (the solvers refuse worse
+    already, naming the resolution), sum-c drift <= 1e-6, per-species budget <= 1e-6.
 
     Args:
         config: validated ``heap`` parameters (or a raw table, validated here).
         out: the run's output directory.
         comm: communicator of the run.
         quiet: no progress bar.
-        resume: accepted for the dispatcher's contract; a steady heap has nothing to resume,
-            so the run is recomputed.
+        resume: return a complete earlier run in ``out`` (a steady heap has no intermediate
+            state worth resuming: anything else is recomputed).
 
     Returns:
         The summary dictionary (also written to ``summary.json``).
     """
     p = config if isinstance(config, Params) else validate(config, SCHEMA)
-    model = build_model(p)
-    summary = Summary(out)
-    summary.set(scene="heap", inputs=to_jsonable(p), groups=model.groups,
-                species={"a": model.a, "values": model.values, "units": model.mixture.units,
-                         "feed_fractions": model.feed}, resumed=False)
-    summary.flush()
-    choice = p.numerics["path"]  # item access: Params.path is the table's own key path
-    paths = ("march", "2d") if choice == "both" else (choice,)
-    sols = []
-    try:
-        for path in paths:
+    with SceneRun("heap", p, out, comm=comm, quiet=quiet, resume=resume) as run:
+        if run.finished:
+            return run.data
+        model = build_model(p)
+        run.start(groups=model.groups, species={
+            "a": model.a, "values": model.values, "units": model.mixture.units,
+            "feed_fractions": model.feed})
+        choice = p.numerics["path"]  # item access: Params.path is the table's own key path
+        sols = []
+        for path in ("march", "2d") if choice == "both" else (choice,):
             if path == "march":
-                sol = _march_reporting(model, p.numerics, summary, comm=comm, quiet=quiet)
+                sol = _march_reporting(model, p.numerics, run)
             else:
                 sol = solve_heap_2d(model, p.numerics, comm=comm)
             sols.append(sol)
-            summary[path] = _summarise(model, sol)
+            run.flush(force=True, **{path: _summarise(model, sol)})
             _write_path_outputs(model, sol, out, p.outputs)
-            summary.flush()
         if len(sols) == 2:
-            summary["comparison"] = compare_paths(model, *sols)
+            run.summary["comparison"] = compare_paths(model, *sols)
         if p.outputs.figures:
             _write_comparison_figures(model, sols, out)
-        worst = max(summary[s.path]["budget"]["worst_relative_error"] for s in sols)
-        summary.set(conservation_worst_relative_error=worst,
-                    dofs={s.path: s.stats["dofs_total"] for s in sols})
-        summary.data.pop("progress", None)
-        summary.complete()
-    except BaseException as err:
-        summary.fail(err)
-        raise
-    return summary.data
+        worst = max(float(s.budget_error().max()) for s in sols)
+        run.check_bounds(min(s.stats["c_min"] for s in sols), max(s.stats["c_max"] for s in sols),
+                         hint="refine numerics.n_z (march) or numerics.nx_2d / nz_2d (2-D)")
+        run.check_sum(max(s.stats["sum_drift"] for s in sols), tol=1e-6,
+                      hint="tighten numerics.picard_tol")
+        run.check("budget", value=worst, limit=1e-6, hint="tighten numerics.picard_tol")
+        run.complete(conservation_worst_relative_error=worst,
+                     dofs={s.path: s.stats["dofs_total"] for s in sols})
+    return run.data

@@ -547,6 +547,7 @@ class LayerSystem:
             lu = (*self._jacobian(a, beta, base, C), beta, a)
             self._rate = 1.0
         previous, stalls = None, 0
+        tol = max(self.picard.tol, self.newton_tol)
         for k in range(1, self.picard.max_iterations + 1):
             D = base[:, :, None] + (beta * a) * self.segregation_bands(C @ self.S.T)
             G = _band_matvec(D, C) - rhs
@@ -556,7 +557,8 @@ class LayerSystem:
                 break
             C = C + dC.reshape(C.shape)
             rate = self._rate if previous is None else change / max(previous, 1e-300)
-            if previous is not None and rate > 0.5:  # slow: refresh the Jacobian here
+            tiny = change < 0.1 * tol  # round-off makes the rate of tiny changes noise
+            if previous is not None and rate > 0.5 and not tiny:
                 stalls = stalls + 1 if fresh and rate > 1.0 else 0
                 if stalls == 3:
                     break
@@ -567,7 +569,7 @@ class LayerSystem:
                 self._rate = max(rate, 0.01)
             previous = change
             left = change * rate / (1.0 - rate) if rate < 1.0 else np.inf  # error left
-            if left < max(self.picard.tol, self.newton_tol):
+            if left < tol or tiny:
                 self._lu = lu
                 self._last = ("newton", lu[0], lu[1], kl, ku)
                 return C, k

@@ -54,11 +54,22 @@ class MolChute:
             cols.append(c.ravel())
         self._rows, self._cols = np.concatenate(rows), np.concatenate(cols)
 
-    def inlet(self, fn, *, sub=64):
-        """Cell averages of ``fn(z) -> (n, len(z))`` (midpoint rule with ``sub`` points a cell)."""
-        t = (np.arange(sub) + 0.5) / sub
-        z = (np.arange(self.N)[:, None] + t[None, :]).ravel() * self.h
-        return np.asarray(fn(z)).reshape(self.n, self.N, sub).mean(axis=2).T.ravel()
+    def inlet(self, fn):
+        """Cell averages of ``fn(z) -> (n, len(z))``: midpoint rule with 16 points a cell, 4096
+        in the cells where ``fn`` is not constant (a step is placed to h/4096)."""
+        out = np.zeros((self.N, self.n))
+        cells = np.arange(self.N)
+        for sub in (16, 4096):
+            t = (np.arange(sub) + 0.5) / sub
+            z = ((cells[:, None] + t[None, :]) * self.h).ravel()
+            values = np.asarray(fn(z), dtype=float).reshape(self.n, cells.size, sub)
+            varies = np.ptp(values, axis=2).max(axis=0) > 0.0
+            done = ~varies if sub == 16 else np.ones(cells.size, bool)
+            out[cells[done]] = values[:, done].mean(axis=2).T
+            cells = cells[~done]
+            if not cells.size:
+                break
+        return out.ravel()
 
     def _faces(self, C):
         cf = 0.5 * (C[1:] + C[:-1])  # (N-1, n)

@@ -37,11 +37,14 @@ step, as ``scipy.integrate.solve_ivp`` controls ``atol``: an error per unit step
 transient at a mixed inlet, whose local errors are damped downstream anyway), and the next step is
 ``h min(max_growth, max(min_shrink, safety r^(-1/(q+1))))`` with ``r = error / tol`` and ``q`` the
 embedded order. A step whose state leaves the admissible set (``MarchSystem.violation``:
-concentrations outside [0, 1]) by ``tol`` more than the march has so far is treated as an error
-of that size: at a no-slip wall the nodes carrying almost no streamwise flux are stiff, and there
-ESDIRK4 (stage order 2) and its embedded estimate share their order-reduced error — measured on
-the inverted inlet at Pe = 1000 (1600 cells, tol 1e-5), the estimate stayed at 5e-6 while the
-wall node went to -2.6e-2 over four steps. A failed nonlinear solve rejects the step and quarters it. Stations (output points,
+concentrations outside [0, 1]) further than the march has so far, by more than
+:data:`VIOLATION_FRACTION` of ``tol``, is rejected as if its error were that excess over the
+fraction. Measured on the inverted inlet at Pe = 1000 (800 cells, tol 1e-4): the estimate allowed
+an undershoot of 5e-5 at a travelling front (within tol), which, on reaching the no-slip wall,
+ran away to -0.35 through steps whose estimates were 1e-13 — the wall nodes carry almost no
+streamwise flux and are stiff, where ESDIRK4 (stage order 2) and its embedded solution share their
+error; SciPy's BDF on the same semi-discrete system stayed above -7e-13. With the rule the march
+stays within [-1e-9, 1 + 1e-9] at 1.1 s. A failed nonlinear solve rejects the step and quarters it. Stations (output points,
 the heap's thirds) are hit exactly.
 """
 
@@ -74,6 +77,8 @@ CN_STARTUP_STEPS = 4
 
 SCHEMES = ("euler", "cn", "esdirk4")
 ADAPTIVE = ("esdirk4",)
+VIOLATION_FRACTION = 1e-3
+"""A step may take the state further out of its admissible set by this fraction of ``tol``."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -336,7 +341,8 @@ def march(
                 error = float(np.max(np.abs(system.filter_error(E)), initial=0.0))
                 # a step that leaves the admissible set by more than tol is as bad as an error:
                 # at a no-slip wall the stiff nodes defeat the estimate (order reduction)
-                ratio = max(error, system.violation(stages[-1][1]) - violation) / control.tol
+                ratio = max(error / control.tol, (system.violation(stages[-1][1]) - violation)
+                            / (VIOLATION_FRACTION * control.tol))
                 factor = (control.max_growth if ratio == 0.0 else
                           control.safety * ratio ** (-1.0 / (tab.embedded_order + 1)))
                 if ratio > 1.0:
@@ -392,7 +398,9 @@ def _step(system: MarchSystem, tab: Tableau, x: float, h: float, C: np.ndarray, 
         C_s, n_its = system.solve_stage(x_s, beta, rhs, _extrapolate(points[-3:], x_s))
         its += n_its
         states.append(C_s)
-        rates.append(system.rate(x_s, C_s))
+        # the rate the stage equation implies, not rate(x_s, C_s): at the stiff wall nodes a
+        # re-evaluation multiplies the iteration's error by the inverse time scale
+        rates.append((system.flux(x_s, C_s) - rhs) / beta)
         points.append((x_s, C_s))
         points.sort(key=lambda p: p[0])
     weights = h * tab.b

@@ -37,9 +37,10 @@ Two discretisations of the same weak form (:mod:`femseg.forms.transport`) are of
   ``x~ = x_end`` and optionally at the bottom), solved by Picard iteration on the lagged
   percolation velocity.
 
-Inlets are imposed by *nodal interpolation*: a discontinuous inlet such as the "inverted" profile of
-eq. (2.21) becomes the P1 interpolant of its node values (each node gets 0 or 1, so ``sum c = 1``
-still holds at every node); the inflow flux used in the budgets is that of the interpolant.
+Inlets are imposed by a *flux-conserving projection* (:func:`inlet_projection`): each node gets
+the u~-weighted mean of the inlet over its hat function, so every species enters with its exact
+streamwise flux, values stay within the inlet's range and ``sum c = 1`` holds at every node; the
+inflow flux used in the budgets is that of the projection.
 
 The guard is measured, not predicted: both paths compute first and then check that
 ``-1e-3 <= c <= 1 + 1e-3`` (:data:`BOUNDS_TOLERANCE`) on every species, node and station. A result
@@ -289,15 +290,49 @@ def bounds_error(bounds: tuple[float, float], *, pe_h: float, cells: int, need: 
                        f"{cells_field})")
 
 
-def _inlet_values(inlet, z: np.ndarray, n: int) -> np.ndarray:
-    """Nodal values ``(len(z), n)`` of the inlet profiles ``inlet(z) -> (n, len(z))``."""
-    values = np.asarray(inlet(z), dtype=float)
-    if values.shape != (n, z.size):
-        raise FemsegError("inlet", f"inlet profile has shape {values.shape}",
-                          f"an array of shape (n_species={n}, n_points)")
-    if not np.all(np.isfinite(values)):
-        raise FemsegError("inlet", "inlet profile is not finite", "finite concentrations")
-    return np.ascontiguousarray(values.T)
+INLET_SUBSAMPLES = (16, 4096)
+"""Midpoint sub-points per cell of the inlet projection: every cell, then the cells where the
+inlet is not constant (a step inside a cell is placed to h/4096)."""
+
+
+def inlet_projection(inlet, z: np.ndarray, n: int, weight: Profile) -> np.ndarray:
+    """Flux-conserving nodal inlet values ``(len(z), n)`` on the sorted nodes ``z``.
+
+    ``c_k = int w c_in phi_k dz / int w phi_k dz`` (P1 hats ``phi_k``, weight ``w = U``,
+    midpoint sub-points :data:`INLET_SUBSAMPLES`): the lumped streamwise flux
+    ``sum_k (int U phi_k) c_k`` of every species equals its inlet flux ``int U c_in dz``, values
+    stay in the inlet's range and ``sum_i c_i = 1`` at every node. Nodal interpolation of a step
+    inlet (eq. 2.21) misplaces each species' flux by up to half a cell, an O(h) error that the
+    whole layer downstream inherits (measured: the inverted inlet at Pe = 1000 then converged at
+    first order).
+
+    Raises:
+        FemsegError: a profile of the wrong shape or not finite.
+    """
+    num, den = np.zeros((z.size, n)), np.zeros(z.size)
+    cells = np.arange(z.size - 1)
+    for level, sub in enumerate(INLET_SUBSAMPLES):
+        t = (np.arange(sub) + 0.5) / sub
+        h = z[cells + 1] - z[cells]
+        zq = (z[cells, None] + h[:, None] * t[None, :]).ravel()
+        values = np.asarray(inlet(zq), dtype=float)
+        if values.shape != (n, zq.size):
+            raise FemsegError("inlet", f"inlet profile has shape {values.shape}",
+                              f"an array of shape (n_species={n}, n_points)")
+        if not np.all(np.isfinite(values)):
+            raise FemsegError("inlet", "inlet profile is not finite", "finite concentrations")
+        values = values.reshape(n, cells.size, sub)
+        varies = np.ptp(values, axis=2).max(axis=0) > 0.0
+        keep = ~varies if level + 1 < len(INLET_SUBSAMPLES) else np.ones(cells.size, bool)
+        w = np.asarray(weight(zq), dtype=float).reshape(cells.size, sub) * (h / sub)[:, None]
+        for phi, shift in ((1.0 - t, 0), (t, 1)):  # the two hats of each cell
+            np.add.at(num, cells[keep] + shift,
+                      np.einsum("ep,iep->ei", (w * phi)[keep], values[:, keep]))
+            np.add.at(den, cells[keep] + shift, (w * phi)[keep].sum(axis=1))
+        cells = cells[~keep]
+        if not cells.size:
+            break
+    return num / np.maximum(den, 1e-300)[:, None]
 
 
 def _gather_sorted(comm, coords: np.ndarray, values: np.ndarray):
@@ -712,7 +747,7 @@ def march_layer(
                             cells_field=cells_field, scheme=scheme,
                             tol=tol if control.adaptive else None)
 
-    C0 = _inlet_values(inlet, z, n)
+    C0 = inlet_projection(inlet, z, n, kinematics.u)
     kept: dict[float, np.ndarray] = {}
     step_x, step_deposit = [x0], []
     state = {"lo": float(C0.min()), "hi": float(C0.max()), "C": C0,
@@ -875,7 +910,8 @@ def solve_layer_2d(
         V, terms, segregation=S, scheme="steady", with_inflow=True, picard=picard,
         petsc_options=options, quadrature_degree=quadrature_degree, prefix="layer2d",
     )
-    c_in = _inlet_values(inlet, xyz[:, 1], n)
+    profile = inlet_projection(inlet, z_nodes, n, kinematics.u)
+    c_in = np.column_stack([np.interp(xyz[:, 1], z_nodes, col) for col in profile.T])
     system.inflow[:] = c_in
     system.C[:] = _initial_guess(guess, xyz, c_in, inlet, z_bot, z_top)
     try:

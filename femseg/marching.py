@@ -39,7 +39,9 @@ transient at a mixed inlet, whose local errors are damped downstream anyway), an
 embedded order. A step whose state leaves the admissible set (``MarchSystem.violation``:
 concentrations outside [0, 1]) further than the march has so far, by more than
 :data:`VIOLATION_FRACTION` of ``tol``, is rejected as if its error were that excess over the
-fraction. Measured on the inverted inlet at Pe = 1000 (800 cells, tol 1e-4): the estimate allowed
+fraction — unless the retried, shorter step deepens the excursion at least half as fast per unit
+x: then the excursion belongs to the semi-discrete solution (an under-resolved mesh), the rule is
+dropped and the caller's bounds check judges the result. Measured on the inverted inlet at Pe = 1000 (800 cells, tol 1e-4): the estimate allowed
 an undershoot of 5e-5 at a travelling front (within tol), which, on reaching the no-slip wall,
 ran away to -0.35 through steps whose estimates were 1e-13 — the wall nodes carry almost no
 streamwise flux and are stiff, where ESDIRK4 (stage order 2) and its embedded solution share their
@@ -302,6 +304,7 @@ def march(
         h = min(h, control.dx)
     history: list[tuple[float, np.ndarray]] = []  # the last step's stages: predictor data
     violation = system.violation(C)  # largest departure from the admissible set so far
+    last_excess, semi_discrete = None, False  # its growth per unit x on a rejected attempt
     attempts = 0
     for target in targets:
         while x < target - 1e-12 * span:
@@ -339,10 +342,17 @@ def march(
             if control.adaptive:
                 E = h_step * np.tensordot(tab.b - tab.b_hat, np.asarray(rates), axes=(0, 0))
                 error = float(np.max(np.abs(system.filter_error(E)), initial=0.0))
-                # a step that leaves the admissible set by more than tol is as bad as an error:
-                # at a no-slip wall the stiff nodes defeat the estimate (order reduction)
-                ratio = max(error / control.tol, (system.violation(stages[-1][1]) - violation)
-                            / (VIOLATION_FRACTION * control.tol))
+                ratio = error / control.tol
+                # a step deepening an excursion out of the admissible set is rejected, unless
+                # a shorter step deepens it as fast per unit x (then it is the semi-discrete
+                # solution's, not the step's, and the caller's bounds check judges it)
+                excess = (system.violation(stages[-1][1]) - violation) / h_step
+                if not semi_discrete and excess * h_step > VIOLATION_FRACTION * control.tol:
+                    if last_excess is not None and excess > 0.5 * last_excess:
+                        semi_discrete = True
+                    else:
+                        last_excess = excess
+                        ratio = max(ratio, excess * h_step / (VIOLATION_FRACTION * control.tol))
                 factor = (control.max_growth if ratio == 0.0 else
                           control.safety * ratio ** (-1.0 / (tab.embedded_order + 1)))
                 if ratio > 1.0:
@@ -358,6 +368,7 @@ def march(
                     h = min(h, control.dx)
             else:
                 h = control.dx  # back to the fixed step after a reduced one
+            last_excess = None
             history = [(xs, Cs) for xs, Cs, _ in stages]
             x_new = target if target - (x + h_step) < 1e-12 * span else x + h_step
             C_old, C = C, stages[-1][1]

@@ -139,17 +139,27 @@ def test_heap_deposition_budget_closes_on_both_paths(scheme):
     assert m.deposition[-1, 1] / m.deposition[1, 1] > m.deposition[-1, 0] / m.deposition[1, 0]
 
 
-def test_step_inlet_is_nodal_and_conserved():
-    """The inverted inlet (eq. 2.21) is interpolated at nodes: 0/1 values summing to 1."""
+def test_step_inlet_is_projected_and_conserved():
+    """The inverted inlet (eq. 2.21) enters with the exact streamwise flux of every species.
+
+    Its flux-conserving projection gives nodes away from the steps exactly 0 or 1, keeps every
+    value in [0, 1] with sum c = 1 at each node, and int u~ c_i dz~ at x~ = 0 equals the inlet's
+    (u~ = z~: (1 - 0.817^2)/2, (0.817^2 - 0.577^2)/2, 0.577^2/2). (Nodal interpolation missed these
+    by up to half a cell; the march then converged at first order.)
+    """
     def inverted(z):
         cs = (z >= 0.817).astype(float)
         cm = ((z >= 0.577) & (z < 0.817)).astype(float)
         return np.vstack([cs, cm, 1.0 - cs - cm])
 
     m = march_layer(LINEAR, segregation=KAPPA, peclet=100.0, inlet=inverted, n_cells=100,
-                    dx=0.02, stations=[0.0, 0.5])
-    assert set(np.unique(m.c[0])) == {0.0, 1.0}
-    assert np.allclose(m.c[0].sum(axis=1), 1.0)
+                    stations=[0.0, 0.5])
+    inlet = m.c[0]
+    exact = np.array([1.0 - 0.817**2, 0.817**2 - 0.577**2, 0.577**2]) / 2.0
+    assert np.abs(m.streamwise_flux[0] - exact).max() < 1e-6
+    far = (np.abs(m.z - 0.577) > 0.011) & (np.abs(m.z - 0.817) > 0.011)
+    assert np.all(np.minimum(np.abs(inlet[far]), np.abs(inlet[far] - 1.0)) < 1e-14)
+    assert inlet.min() >= 0.0 and inlet.max() <= 1.0 + 1e-15 and np.allclose(inlet.sum(axis=1), 1.0)
     assert np.all(m.conservation_error < 1e-8)
     assert -1e-3 <= m.bounds[0] and m.bounds[1] <= 1 + 1e-3
 
@@ -170,8 +180,9 @@ def test_guard_is_measured_not_predicted():
 
     Linear profile, Pe = 100: 45 cells (Pe_h = 1.11, which the old guard refused) stay within
     [-1e-3, 1 + 1e-3] (min c = -4.4e-4) and are accepted, closer to a 400-cell march than 40
-    cells would be; 40 cells (Pe_h = 1.25) reach min c = -4.0e-3 and are refused naming
-    numerics.n_cells with 80 cells (twice those in use; Pe_h <= 1 needs 50).
+    cells would be; 40 cells (Pe_h = 1.25) cross -1e-3 at x~ ~ 0.1 (they would reach -4.0e-3),
+    where the march stops and is refused naming numerics.n_cells with 80 cells (twice those in
+    use; Pe_h <= 1 needs 50).
     """
     accepted = march_layer(LINEAR, segregation=KAPPA, peclet=100.0, inlet=mixed(3), n_cells=45,
                            stations=[1.0])
@@ -185,7 +196,7 @@ def test_guard_is_measured_not_predicted():
     with pytest.raises(FemsegError) as err:
         march_layer(LINEAR, segregation=KAPPA, peclet=100.0, inlet=mixed(3), n_cells=40)
     assert err.value.field == "numerics.n_cells" and err.value.allowed.startswith(">= 80 cells")
-    assert "min -4.0" in str(err.value)
+    assert "concentration left [0, 1] (min -1.0" in str(err.value)  # stopped at the crossing
 
 
 def test_refusals_name_a_change_of_the_setting_at_fault():

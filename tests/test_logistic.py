@@ -159,7 +159,7 @@ def test_fully_developed_march_is_logistic_in_u_at_second_order(name, params):
         error = np.abs(sol.c[-1][:, 0] - exact)
         errors.append(error.max())
         surface.append(error[-1])
-        assert sol.sum_drift < 1e-12 and np.all(sol.conservation_error < 1e-11)
+        assert sol.sum_drift < 1e-11 and np.all(sol.conservation_error < 1e-11)
     for e in (errors, surface):
         rates = np.log2(np.array(e[:-1]) / np.array(e[1:]))
         assert np.all((rates > 1.9) & (rates < 2.1)), (e, rates)

@@ -765,8 +765,9 @@ def march_layer(
         state["hi"] = max(state["hi"], float(C.max()))
         state["drift"] = max(state["drift"], float(np.abs(C.sum(axis=1) - 1.0).max()))
         state["C"] = C
-        if not (-0.5 < state["lo"] and state["hi"] < 1.5):  # far out: stop early
-            raise failure((state["lo"], state["hi"]))
+        error = failure((state["lo"], state["hi"]))
+        if error is not None:  # refused whatever follows: stop here
+            raise error
         step_x.append(step.x_new)
         step_deposit.append(sum(w * system.outflow(C_s) for _, C_s, w in step.stages))
         if record_steps or wanted(step.x_new, record):

@@ -23,8 +23,6 @@ from __future__ import annotations
 
 import dolfinx_solver  # noqa: F401  (must precede dolfinx)
 
-import json
-import math
 import time
 from typing import Any
 
@@ -33,11 +31,15 @@ from dolfinx import fem, mesh
 from mpi4py import MPI
 
 from femseg import groups
-from femseg.config import OUTPUTS, Field, Params, Section, register_schema, to_jsonable
+from femseg.config import OUTPUTS, Field, Params, Section, register_schema
 from femseg.errors import FemsegError
 from femseg.kinematics.chute import ChuteProfile, make_chute_profile
-from femseg.output import FieldWriter, OutputDir, Summary, new_figure, plot_field, rgb_composite
-from femseg.scenes.layer import LayerKinematics, LayerSolution, march_layer, solve_layer_2d
+from femseg.output import FieldWriter, OutputDir, new_figure, plot_field, rgb_composite
+from femseg.marching import SCHEMES
+from femseg.scenes.base import SceneRun
+from femseg.scenes.layer import (
+    COUPLINGS, LayerKinematics, LayerSolution, march_layer, solve_layer_2d,
+)
 from femseg.segregation import SizeSegregation
 from femseg.species import PicardOptions
 
@@ -114,15 +116,25 @@ SCHEMA = Section(
         "numerics",
         Field("path", str, default="march", choices=("march", "2d", "both")),
         Field("n_cells", int, default=200, lo=2, doc="march: cells across the layer"),
-        Field("dx", float, default=0.005, lo=0.0, lo_open=True, doc="march: x~ step"),
-        Field("scheme", str, default="euler", choices=("euler", "cn"),
-              doc="march: x~ stepping (euler: monotone; cn: 2nd order, smooth cases)"),
+        Field("scheme", str, default="esdirk4", choices=SCHEMES,
+              doc="march: x~ integrator (esdirk4: adaptive, 4th order, L-stable; euler and cn: "
+                  "fixed dx)"),
+        Field("tol", float, default=1e-4, lo=0.0, lo_open=True,
+              doc="march, esdirk4: largest local x~ error of a step (max norm)"),
+        Field("dx", float, required=False, lo=0.0, lo_open=True,
+              doc="march: the x~ step of euler/cn; the largest step of esdirk4"),
+        Field("coupling", str, default="auto", choices=COUPLINGS,
+              doc="march: species coupling of a stage (Newton, Picard, or by species count)"),
         Field("nx", int, default=100, lo=2, doc="2-D: cells along x~"),
         Field("nz", int, default=50, lo=2, doc="2-D: cells across the layer"),
-        Field("supg", str, default="bulk", choices=("bulk", "full")),
-        Field("picard_tol", float, default=1e-10, lo=0.0, lo_open=True),
+        Field("supg", str, default="bulk", choices=("bulk", "full"),
+              doc="2-D: SUPG along the bulk velocity or each species' velocity (the march is "
+                  "Galerkin across the layer, its bounds checked)"),
+        Field("picard_tol", float, default=1e-10, lo=0.0, lo_open=True,
+              doc="nonlinear tolerance (max change of c): 2-D Picard, march stages"),
         Field("picard_max", int, default=200, lo=1),
-        Field("relaxation", float, default=1.0, lo=0.0, hi=1.0, lo_open=True),
+        Field("relaxation", float, default=1.0, lo=0.0, hi=1.0, lo_open=True,
+              doc="2-D Picard under-relaxation"),
         doc="discretisation",
     ),
     OUTPUTS,
@@ -220,9 +232,9 @@ class ChuteCase:
 
     @property
     def kinematics(self) -> LayerKinematics:
-        """``u~``, ``gamma~`` of the profile (``w~ = 0``, fully developed)."""
-        p = self.profile
-        return LayerKinematics(u=lambda x, z: p.streamwise(z), gamma=lambda x, z: p.shear(z))
+        """``u~(z~)`` of the profile (``w~ = 0``, fully developed); the forms take its P1
+        interpolant and the shear rate as that interpolant's derivative (exact cell means)."""
+        return LayerKinematics(u=self.profile.streamwise)
 
     def groups_summary(self) -> dict[str, Any]:
         """Dimensionless groups and lengths for ``summary.json``."""
@@ -286,22 +298,29 @@ def _stations(params: Params) -> np.ndarray:
 
 
 def solve(case: ChuteCase, *, comm: MPI.Comm = MPI.COMM_WORLD) -> dict[str, LayerSolution]:
-    """Run the numerics path(s) of ``case``; returns ``{"march": ..., "2d": ...}`` as requested."""
+    """Run the numerics path(s) of ``case``; returns ``{"march": ..., "2d": ...}`` as requested.
+
+    Raises:
+        FemsegError: naming the setting to change when a path fails or leaves [0, 1].
+    """
     num, x_end = case.params.numerics, case.params.domain.x_end
     picard = PicardOptions(tol=num.picard_tol, max_iterations=num.picard_max,
                            relaxation=num.relaxation)
     common = dict(segregation=case.kappa, peclet=case.Pe, inlet=case.inlet,
-                  x_range=(0.0, x_end), supg=num.supg, picard=picard)
+                  x_range=(0.0, x_end), picard=picard)
     out: dict[str, LayerSolution] = {}
+    if num["path"] == "march" and num.supg == "full":
+        raise FemsegError("numerics.supg", "'full' SUPG is a 2-D option: the march is Galerkin "
+                          "across the layer and refuses results outside [0, 1]",
+                          "'bulk' with path = 'march', or path = '2d' / 'both'")
     if num["path"] in ("march", "both"):
-        n_steps = max(1, math.ceil(x_end / num.dx - 1e-9))
-        record = np.union1d(np.linspace(0.0, x_end, n_steps + 1), _stations(case.params))
-        out["march"] = march_layer(case.kinematics, n_cells=num.n_cells, dx=num.dx,
-                                   stations=record, scheme=num.scheme, **common)
+        out["march"] = march_layer(case.kinematics, n_cells=num.n_cells, scheme=num.scheme,
+                                   tol=num.tol, dx=num.dx, coupling=num.coupling,
+                                   stations=_stations(case.params), record_steps=True, **common)
     if num["path"] in ("2d", "both"):
         guess = out.get("march", "mixed")
         out["2d"] = solve_layer_2d(case.kinematics, nx=num.nx, nz=num.nz, guess=guess,
-                                   comm=comm, **common)
+                                   supg=num.supg, comm=comm, **common)
     return out
 
 
@@ -481,53 +500,53 @@ def _diagnostics(sol: LayerSolution) -> dict[str, Any]:
         "min_c": sol.bounds[0], "max_c": sol.bounds[1],
         "sum_c_drift": sol.sum_drift,
         "cell_peclet": sol.cell_peclet,
+        **({"march": sol.march.as_dict()} if sol.march is not None else {}),
     }
 
 
 def run(config: Params, out: OutputDir, *, comm: MPI.Comm = MPI.COMM_WORLD, quiet: bool = False,
         resume: bool = False) -> dict:
-    """Run one chute scene and write its outputs (scene contract, see :mod:`femseg.run`).
+    """Run one chute scene and write its outputs (:class:`~femseg.scenes.base.SceneRun`).
 
-    ``resume`` returns the summary of a completed earlier run in ``out`` without recomputing
-    (a steady chute has no intermediate state worth resuming).
+    Checks: concentrations within [-1e-3, 1 + 1e-3] on every path (the solvers refuse worse
+    already, naming the setting), sum-c drift <= 1e-8, streamwise-flux budget <= 1e-8.
+    ``resume`` returns the summary of a completed earlier run in ``out`` without recomputing (a
+    steady chute has no intermediate state worth resuming).
     """
-    if resume and comm.rank == 0 and out.file("summary.json").is_file():
-        previous = json.loads(out.file("summary.json").read_text())
-    else:
-        previous = None
-    previous = comm.bcast(previous, root=0)
-    if previous is not None and previous.get("status") == "complete":
-        return previous
-
-    start = time.perf_counter()
-    with Summary(out) as summary:
-        summary.set(scene="chute", inputs=to_jsonable(config))
+    with SceneRun("chute", config, out, comm=comm, quiet=quiet, resume=resume) as run:
+        if run.finished:
+            return run.data
         case = make_case(config)
-        summary.set(groups=case.groups_summary(), species={
+        start = time.perf_counter()
+        run.start(groups=case.groups_summary(), species={
             "sizes_mm": case.sizes, "large": case.large, "medium": case.medium,
             "small": case.small, "inlet": config.inlet.kind})
-        summary.flush()
         sols = solve(case, comm=comm)
         main = sols.get("march", sols.get("2d"))
-        summary.set(path=config.numerics["path"],
-                    paths={k: _diagnostics(v) for k, v in sols.items()},
-                    **_diagnostics(main))
+        run.summary.set(path=config.numerics["path"],
+                        paths={k: _diagnostics(v) for k, v in sols.items()}, **_diagnostics(main))
         if len(sols) == 2:
-            summary.set(march_vs_2d=path_difference(sols))
+            run.summary.set(march_vs_2d=path_difference(sols))
         outputs = config.outputs
         if outputs.profiles:
             _write_profiles(out, case, main)
         if outputs.fields:
-            out_np = {"x": main.x, "z": main.z, "c": main.c, "sizes_mm": case.sizes}
             if comm.rank == 0:
-                np.savez(out.file("field.npz"), **out_np)
+                np.savez(out.file("field.npz"), x=main.x, z=main.z, c=main.c,
+                         sizes_mm=case.sizes)
             _write_fields(out, case, main, comm)
         if outputs.figures:
             _write_figures(out, case, main)
-        summary.set(run_time_s=time.perf_counter() - start)
-    comm.barrier()  # rank 0 writes the files: they are complete on every rank's return
+        paths = list(sols.values())
+        run.check_bounds(min(s.bounds[0] for s in paths), max(s.bounds[1] for s in paths),
+                         hint="refine numerics.n_cells (march) or numerics.nx / nz (2-D)")
+        run.check_sum(max(s.sum_drift for s in paths), tol=1e-8,
+                      hint="tighten numerics.picard_tol")
+        run.check("budget", value=max(float(np.max(s.conservation_error)) for s in paths),
+                  limit=1e-8, hint="tighten numerics.picard_tol")
+        run.complete(run_time_s=time.perf_counter() - start)
     if not quiet and comm.rank == 0:
         print(f"chute: Pe = {case.Pe:.4g}, {main.path} path, "
               f"conservation error {float(np.max(main.conservation_error)):.1e}, "
               f"c in [{main.bounds[0]:.3g}, {main.bounds[1]:.3g}]")
-    return summary.data
+    return run.data

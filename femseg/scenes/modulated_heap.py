@@ -91,6 +91,7 @@ from femseg.kinematics.modulated import (
 )
 from femseg.linear import LinearSolver, destroy_petsc_objects
 from femseg.output import OutputDir, Summary, atomic_write_bytes, new_figure
+from femseg.problem import assembly_time
 from femseg.progress import Progress
 from femseg.scenes.mixture_input import build_mixture, mixture_section
 from femseg.segregation import SizeSegregation
@@ -708,6 +709,7 @@ class LayerProblem:
         self._mass = fem.form(self._c_probe * self._dx)
         self.length = self._bottom_vector(fem.form(v * self._ds_bottom))
         self.ledger: DepositLedger | None = None
+        self.ledger_path: Path | None = None
         self.budget = {"fed": np.zeros(self.n), "deposited": np.zeros(self.n),
                        "eroded": np.zeros(self.n)}
         self._step_info: dict[str, Any] = {}
@@ -854,35 +856,84 @@ class LayerProblem:
                                                                side="right") - 1])
         return min(self.steps, (self.t - last) / dt + 1e-9)
 
-    def prepare_step(self) -> tuple[int, str]:
-        """Kinematics and erosion data for the step from ``self.t`` (propagating model)."""
-        phase = self.phase_of(self.t)
-        scheme = self._scheme(None)
-        dt = float(self.dt.value)
+    # -- the Problem interface (femseg.problem.Problem) ----------------------------------------
+    @property
+    def system(self) -> LayerProblem:
+        """The problem is its own species system (``solve``, levels, ``dt``)."""
+        return self
+
+    @property
+    def restarted(self) -> bool:
+        """The mesh never changes."""
+        return False
+
+    def prepare(self, t: float, h: float, scheme: str) -> None:
+        """Phase, scheme, kinematics (propagating: at the step midpoint) and erosion data."""
+        self.t = t
+        self.dt.value = h
+        phase = self.phase_of(t)
+        scheme = self._scheme(scheme)
         if self.propagating:
-            theta = 0.5 if scheme == "cn" else 1.0
-            t_mid = (self.t + theta * dt) * self.time_scale
-            self.set_kinematics(t_mid)
+            self.set_kinematics(assembly_time(t, h, "cn") * self.time_scale)
         w_plus, w_minus = self._w
-        thickness = dt * np.abs(w_minus) / self.length
-        scale = self._height_scale(phase)
+        thickness = h * np.abs(w_minus) / self.length
         c_bed = np.zeros((self.x_bottom.size, self.n))
         if np.any(thickness > 0.0):
-            c_bed = self.ledger.bed_composition(thickness * scale)
-        self._step_info = {"phase": phase, "scheme": scheme, "dt": dt, "w_plus": w_plus,
-                           "w_minus": w_minus, "c_bed": c_bed, "thickness": thickness,
+            c_bed = self.ledger.bed_composition(thickness * self._height_scale(phase))
+        self._step_info = {"phase": phase, "scheme": scheme, "dt": h, "w_plus": w_plus,
+                           "w_minus": w_minus, "c_bed": c_bed,
                            "inflow": self.comm.allreduce(fem.assemble_scalar(self._inflow_rate),
                                                          op=MPI.SUM)}
-        return phase, scheme
+
+    def cancel(self) -> None:
+        """Forget a prepared step."""
+        self._step_info = {}
+
+    def accept(self, t_new: float, *, final: bool = True) -> None:
+        """Book the step in the ledger and the budget, shift the levels."""
+        self._advance()
+        self.t = t_new
+        if self.propagating:
+            self.t_phys = t_new * self.time_scale
+
+    def snapshot(self) -> Any:
+        """Adaptive steps are not supported (the ledger is append-only)."""
+        raise FemsegError("numerics.adaptive", "the modulated heap takes fixed steps",
+                          "a fixed numerics.dt")
+
+    def restore(self, snap: Any) -> None:
+        """See :meth:`snapshot`."""
+        self.snapshot()
+
+    def checkpoint_state(self) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+        """Levels (dof-keyed) and clock, budget and ledger length; the ledger itself is written
+        to ``ledger_path`` first (append-only: a newer ledger file is truncated on resume)."""
+        if self.ledger_path is not None:
+            _save_ledger(self.ledger_path, self.ledger, self.comm)
+        meta = {"t": self.t, "t_phys": self.t_phys, "steps": self.steps,
+                "rows": self.ledger.steps,
+                "budget": {k: v.tolist() for k, v in self.budget.items()}}
+        return {"C_old": self.C_old, "C_older": self.C_older}, meta
+
+    def resume_domain(self, meta: Mapping[str, Any]) -> None:
+        """The mesh is rebuilt identically from the configuration."""
+
+    def load_state(self, arrays: Mapping[str, np.ndarray], meta: Mapping[str, Any]) -> None:
+        """Levels, clock, budget and ledger from a checkpoint."""
+        self.C_old[:], self.C_older[:] = arrays["C_old"], arrays["C_older"]
+        self.C[:] = self.C_old
+        self.t, self.t_phys, self.steps = meta["t"], meta["t_phys"], meta["steps"]
+        self.budget = {k: np.asarray(v, dtype=float) for k, v in meta["budget"].items()}
+        self.ledger = _load_ledger(self.ledger_path, self.n, meta["rows"])
 
     def _height_scale(self, phase: int) -> float:
         """Deposit thickness per unit dimensionless volume per unit x~: delta (mm or delta_0)."""
         return self.delta if self.propagating else 2.0 * self.model.phases[phase].rise
 
     def solve(self, *, scheme: str | None = None, guess: np.ndarray | None = None) -> int:
-        """One step from ``C_old`` (TimeStepper interface); stores the result in ``C``."""
-        phase, scheme = self.prepare_step()
-        return self._solve(phase, scheme, guess)
+        """The prepared step from ``C_old`` (species-system interface); result in ``C``."""
+        info = self._step_info
+        return self._solve(info["phase"], info["scheme"], guess)
 
     def _load_bed(self, i: int) -> None:
         info = self._step_info
@@ -950,8 +1001,8 @@ class LayerProblem:
         self.iterations.append(it)
         return it
 
-    def advance(self) -> None:
-        """Accept the step: ledger, budget, time; shift the levels (TimeStepper interface)."""
+    def _advance(self) -> None:
+        """Accept the step: ledger, budget, time; shift the levels."""
         info = self._step_info
         dt, phase = info["dt"], info["phase"]
         theta = 0.5 if info["scheme"] == "cn" else 1.0
@@ -965,13 +1016,11 @@ class LayerProblem:
         self.budget["fed"] += dt * info["inflow"] * self.model.fractions
         self.budget["deposited"] += outflow.sum(axis=0)
         self.budget["eroded"] += inflow.sum(axis=0)
-        self.t += dt
-        if self.propagating:
-            self.t_phys = self.t * self.time_scale
-        else:
+        if not self.propagating:
             ts = self.model.phases[phase].time_scale
             self.t_phys += dt * (ts if ts is not None else 1.0)
-        self.ledger.record(t=self.t, dt=dt, phase=phase, t_phys=self.t_phys,
+        t_new = self.t + dt
+        self.ledger.record(t=t_new, dt=dt, phase=phase, t_phys=self.t_phys,
                            deposit=scale * outflow / length, erosion=scale * inflow / length)
         self.steps += 1
         self.C_older[:] = self.C_old
@@ -1403,17 +1452,13 @@ def _run_layer(p: Params, model: ModulatedModel, setup: _Setup, out: OutputDir,
         lo, hi = problem.bounds(problem.C_old)
         state.update(c_min=lo, c_max=hi)
 
+    problem.ledger_path = ledger_path
+
     def get_state():
-        _save_ledger(ledger_path, problem.ledger, comm)
-        return {}, {**state, "t": problem.t, "t_phys": problem.t_phys, "steps": problem.steps,
-                    "rows": problem.ledger.steps,
-                    "budget": {k: v.tolist() for k, v in problem.budget.items()}}
+        return {}, dict(state)
 
     def set_state(arrays, meta):
         state.update({k: meta[k] for k in state})
-        problem.t, problem.t_phys, problem.steps = meta["t"], meta["t_phys"], meta["steps"]
-        problem.budget = {k: np.asarray(v) for k, v in meta["budget"].items()}
-        problem.ledger = _load_ledger(ledger_path, model.n, meta["rows"])
 
     outputs = sorted(set(setup.switches) | set(setup.snapshots))
     snaps = {round(t, 9) for t in setup.snapshots}

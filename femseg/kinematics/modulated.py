@@ -61,6 +61,8 @@ from pathlib import Path
 from typing import Protocol, runtime_checkable
 
 import numpy as np
+import ufl
+from mpi4py import MPI
 from scipy import linalg
 from scipy.special import erf
 
@@ -77,6 +79,7 @@ __all__ = [
     "SwitchingFlux",
     "TraceFeed",
     "WedgeFront",
+    "WedgeKinematics",
     "front_constant",
     "lab_stream_function",
     "layer_profile",
@@ -540,3 +543,128 @@ def lab_stream_function(q: np.ndarray, z: np.ndarray, h: np.ndarray, *, delta: f
     inside = zeta >= -1.0
     return np.where(inside, np.asarray(q, float) * layer_profile(np.clip(zeta, -1.0, 0.0), k=k),
                     0.0)
+
+
+# -- the wedge on a moving mesh (figs. 4.6-4.7) ---------------------------------------------------
+class WedgeKinematics:
+    """Lab-frame flow of a flowing layer over a static bed with a local flux q(x, t).
+
+    Implements :class:`femseg.kinematics.base.Kinematics` on a wedge mesh
+    (:mod:`femseg.meshes.wedge`): nodes move vertically, ``nx + 1`` columns at x_a = a W/nx.
+
+    * Surface rise (MOVING.md sec. 4, dh/dt = -dq/dx): the P1 rise rate hdot_h is the lumped L2
+      projection of -dq_I/dx, q_I the P1 interpolant of q(., t) on the columns:
+      hdot_a |phi_a| = -(q_{a+1} - q_{a-1})/2 (one-sided at the ends), so
+      int_0^W hdot_h dx = q(0, t) - q(W, t) = q(0, t) exactly: the surface takes up the feed.
+      The scene's mesh motion moves the surface nodes with this rate (:meth:`rise_rate`).
+    * Stream function, one continuous P2 field (MOVING.md sec. 2):
+      psi = Q_h(x) G((z - h_h(x))/delta) in the layer, 0 in the bed, with
+      Q_h(x) = q(0, t) - int_0^x hdot_h (quadratic on each column interval, exact in P2) and
+      h_h the current (P1) surface. On the surface psi = Q_h, so the velocity's normal flux
+      through every surface facet, -d psi/ds, equals the mesh's, hdot_h dx: the surface is an
+      exact discrete streamline *relative to the mesh* (no volume leaks through it); Q_h(W) = 0,
+      so the end wall is a streamline; G(-1) = 0 makes the layer bottom and the bed psi = 0
+      (static bed), and the inflow through x = 0 in the layer is q(0, t).
+    * Shear rate gamma_dot = d u/dz = Q_h (k/delta)^2 e^{k (z - h)/delta}/(1 - e^{-k}) in the layer
+      (Q_h, h as P1 nodal fields), segregation along n = (0, 1) (normal to the mean slope), normal
+      diffusion D in the layer, none in the bed (``diffusion = "normal"``, D chi).
+
+    For q = q_1 (1 - x/W) the rise is uniform, hdot = q_1/W, Q_h = q and psi is eq. (E.1)'s stream
+    function in the lab frame: relative to the mesh the layer velocity is eq. (4.4).
+
+    Args:
+        flux: ``flux(x, t)`` of the local flux (:class:`PropagatingFlux`, mm^2/s).
+        geometry: the wedge geometry (:class:`femseg.meshes.wedge.WedgeGeometry`).
+        k: velocity profile constant.
+        diffusivity: D in the layer (mm^2/s).
+    """
+
+    diffusion = "normal"
+
+    def __init__(self, flux, geometry, *, k: float = HEAP_K_DEFAULT, diffusivity: float) -> None:
+        self.flux = flux
+        self.geometry = geometry
+        self.k = float(k)
+        self.D = require_positive("heap.D", diffusivity, units="mm^2/s")
+        self._mesh = None
+        self.x = geometry.x_columns
+        self.dx = geometry.W / geometry.nx
+
+    # -- the rise rate, shared with the mesh motion -------------------------------------------
+    def rise_rate(self, t: float) -> np.ndarray:
+        """Nodal dh/dt of the columns at time t (lumped projection of -dq/dx)."""
+        q = self.flux(self.x, t)
+        rate = np.empty_like(q)
+        rate[1:-1] = -(q[2:] - q[:-2]) / (2.0 * self.dx)
+        rate[0] = -(q[1] - q[0]) / self.dx
+        rate[-1] = -(q[-1] - q[-2]) / self.dx
+        return rate
+
+    def column_flux(self, t: float, x: np.ndarray) -> np.ndarray:
+        """Q_h(x) = q(0, t) - int_0^x hdot_h at positions x (exact for the P1 rate)."""
+        rate = self.rise_rate(t)
+        q0 = float(self.flux(np.array([0.0]), t)[0])
+        cumulative = np.concatenate([[0.0], np.cumsum(0.5 * self.dx * (rate[1:] + rate[:-1]))])
+        a = np.clip(np.floor(x / self.dx).astype(np.int64), 0, self.geometry.nx - 1)
+        s = x / self.dx - a
+        inner = self.dx * (rate[a] * s + 0.5 * (rate[a + 1] - rate[a]) * s**2)
+        return q0 - cumulative[a] - inner
+
+    def surface(self, domain) -> np.ndarray:
+        """Current surface height of every column (all ranks), from the mesh geometry."""
+        x = domain.mesh.geometry.x
+        nodes = self._nodes
+        top = nodes.in_layer & (nodes.fraction < 1e-9)
+        h = np.full(self.x.size, -np.inf)
+        np.maximum.at(h, nodes.column[top], x[top, 1])
+        out = np.empty_like(h)
+        domain.comm.Allreduce(h, out, op=MPI.MAX)
+        return out
+
+    # -- the Kinematics protocol ----------------------------------------------------------------
+    def _build(self, domain) -> None:
+        from dolfinx import fem
+
+        from femseg.kinematics.base import StreamFunctionFlow
+
+        self._mesh = domain.mesh
+        self._nodes = self.geometry.nodes(domain.mesh.geometry.x)
+        self.flow = StreamFunctionFlow(domain)
+        self.velocity = self.flow.velocity
+        V1 = fem.functionspace(domain.mesh, ("Lagrange", 1))
+        self._Q = fem.Function(V1, name="Q_h")
+        self._h = fem.Function(V1, name="h_h")
+        self.layer_indicator = domain.indicator("layer")
+        D = fem.Function(self.layer_indicator.function_space, name="D")
+        D.x.array[:] = self.D * self.layer_indicator.x.array
+        self.diffusivity = D
+        self.normal = ufl.as_vector((0.0, 1.0))
+        X = ufl.SpatialCoordinate(domain.mesh)
+        k, delta = self.k, self.geometry.delta
+        self.shear_rate = self.layer_indicator * ufl.max_value(self._Q, 0.0) * (
+            (k / delta) ** 2 / -math.expm1(-k)) * ufl.exp(k * ufl.min_value(
+                X[1] - self._h, 0.0) / delta)
+        bed = domain.cells("bed")
+        P2 = self.flow.space
+        self._bed_dofs = np.unique(P2.dofmap.list[bed].ravel())
+        self._layer_dofs = np.setdiff1d(np.unique(P2.dofmap.list[domain.cells("layer")].ravel()),
+                                        self._bed_dofs)
+        x1 = V1.tabulate_dof_coordinates()[:, 0]
+        self._col1 = np.rint(x1 / self.dx).astype(np.int64)
+
+    def update(self, t: float, domain) -> None:
+        """Set psi, Q_h and h_h for time t on the domain's current geometry."""
+        if domain.mesh is not self._mesh:
+            self._build(domain)
+        h = self.surface(domain)
+        xz = self.flow.dof_coordinates()
+        psi = np.zeros(xz.shape[0])
+        d = self._layer_dofs
+        x, z = xz[d, 0], xz[d, 1]
+        h_at = np.interp(x, self.x, h)
+        zeta = np.clip((z - h_at) / self.geometry.delta, -1.0, 0.0)
+        psi[d] = self.column_flux(t, x) * layer_profile(zeta, k=self.k)
+        self.flow.set(psi)
+        self.flow.psi.x.scatter_forward()
+        self._Q.x.array[:] = self.column_flux(t, self.x[self._col1])
+        self._h.x.array[:] = h[self._col1]

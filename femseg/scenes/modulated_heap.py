@@ -112,6 +112,7 @@ __all__ = [
     "stratified_heap",
 ]
 
+WEDGE_PETSC = None
 MODELS = ("switching", "propagating", "wedge")
 FEEDS = ("phases", "ramp", "sine", "trace")
 
@@ -187,6 +188,30 @@ SCHEMA = Section(
         Field("t_reach", float, default=4.0, units="s", lo=0.0, lo_open=True,
               doc="time a front needs to reach the end wall, W^2/C (sets C when A, C absent)"),
         Field("n_cells", int, default=200, lo=4, hi=20000, doc="1-D P1 cells of eq. 4.7"),
+    ),
+    Section(
+        "wedge",
+        Field("q1", float, default=3500.0, units="mm^2/s", lo=0.0, lo_open=True,
+              doc="steady feed before the step (fig. 4.6/4.7: 35 cm^2/s)"),
+        Field("q2", float, default=6500.0, units="mm^2/s", lo=0.0, lo_open=True,
+              doc="feed after the step at t = 0 (fig. 4.6: 65, fig. 4.7: 12 cm^2/s)"),
+        Field("times", list[float], default=[0.0, 2.0, 4.0], units="s", lo=0.0,
+              doc="output times (the last one ends the run)"),
+        Field("nx", int, default=138, lo=4, hi=20000, doc="columns along the heap"),
+        Field("n_layer", int, default=12, lo=2, hi=1000, doc="cells across the layer"),
+        Field("n_bed", int, default=16, lo=1, hi=1000, doc="cells across the bed band"),
+        Field("layer_bump", float, default=0.15, lo=0.0, hi=1.0, lo_open=True,
+              doc="gmsh Bump coefficient of the layer rows (< 1: finer at surface and bottom)"),
+        Field("bed_depth", float, default=4.0, lo=0.0, lo_open=True,
+              doc="bed band below the layer, in delta (must hold what a negative wedge erodes)"),
+        Field("dt", float, default=0.005, units="s", lo=0.0, lo_open=True, doc="time step"),
+        Field("alpha_1", float, default=25.0, units="deg", lo=0.0, hi=80.0, lo_open=True,
+              doc="mean surface angle of the q1 heap (reported; with alpha_w it sets C)"),
+        Field("alpha_w", float, required=False, units="deg", lo=0.0, hi=80.0, lo_open=True,
+              doc="mean wedge angle; default: the one that makes C = W^2/t_reach (eq. 4.6)"),
+        Field("march_nz", int, default=200, lo=10, hi=5000,
+              doc="cells of the steady heap march that gives the initial state"),
+        doc="one feed step on a moving mesh of layer and bed (figs. 4.6-4.7)",
     ),
     Section(
         "run",
@@ -1400,20 +1425,19 @@ def run(config: Mapping[str, Any], out: OutputDir, *, comm: MPI.Comm, quiet: boo
     p = config if isinstance(config, Params) else validate(config, SCHEMA)
     start = time.perf_counter()
     model = build_model(p)
-    if p.run.model == "wedge":
-        from femseg.scenes.modulated_wedge import run_wedge
-
-        return run_wedge(p, model, out, comm=comm, quiet=quiet, resume=resume)
     summary = Summary(out)
     summary.set(scene="modulated_heap", model=p.run.model, inputs=to_jsonable(p),
                 groups=model.groups, groups_check=check_printed_groups(model),
                 species={"sizes_mm": model.sizes, "fractions": model.fractions}, resumed=False)
     summary.flush()
     try:
-        setup = (_setup_switching if p.run.model == "switching" else _setup_propagating)(
-            p, model, comm)
-        result = _run_layer(p, model, setup, out, summary, comm=comm, quiet=quiet,
-                            resume=resume)
+        if p.run.model == "wedge":
+            result = _run_wedge(p, model, out, summary, comm=comm, quiet=quiet, resume=resume)
+        else:
+            setup = (_setup_switching if p.run.model == "switching" else _setup_propagating)(
+                p, model, comm)
+            result = _run_layer(p, model, setup, out, summary, comm=comm, quiet=quiet,
+                                resume=resume)
         summary.data.pop("progress", None)
         summary.set(run_time_s=time.perf_counter() - start, **result)
         failed = [name for name, c in result["checks"].items() if not c["ok"]]
@@ -1580,3 +1604,315 @@ def _report(p: Params, model: ModulatedModel, setup: _Setup, out: OutputDir,
                         "limit": result.get("layer_spacing", {}).get("cell")},
         })
     return result
+
+
+# -- the wedge (figs. 4.6-4.7): one feed step on a moving mesh of layer and bed ----------------
+@dataclass(frozen=True, slots=True, kw_only=True)
+class WedgeSetup:
+    """The wedge run's physical parameters (mm, s).
+
+    Attributes:
+        delta: layer thickness; D: diffusion coefficient in the layer (eq. 5.5 at q1);
+        A, C: eqs. 4.6-4.7; alpha_1, alpha_w: the mean angles that give C (eq. 4.6);
+        Lambda, Pe: the heap groups of the initial q1 state.
+    """
+
+    q1: float
+    q2: float
+    delta: float
+    D: float
+    A: float
+    C: float
+    alpha_1: float
+    alpha_w: float
+    Lambda: float
+    Pe: float
+
+    def as_dict(self) -> dict[str, Any]:
+        """JSON-able summary entry."""
+        return {"q1_mm2_s": self.q1, "q2_mm2_s": self.q2, "delta_mm": self.delta,
+                "D_mm2_s": self.D, "A_mm2_s": self.A, "C_mm2_s": self.C,
+                "alpha_1_deg": self.alpha_1, "alpha_w_deg": self.alpha_w,
+                "Lambda": self.Lambda, "Pe": self.Pe}
+
+
+def wedge_setup(p: Params, model: ModulatedModel) -> WedgeSetup:
+    """delta (10 d_bar), D (eq. 5.5 at q1), A and C (front section or angles), groups at q1.
+
+    Without ``front.A``/``front.C`` and ``wedge.alpha_w`` the front reaches the end wall at the
+    last output time: C = W^2/t_last, A = C/2 (linearised flux-slope relation), and
+    tan a_w = tan a_1 + 2 (q2 - q1)/C (eq. 4.6).
+    """
+    w, h = p.wedge, p.heap
+    if w.q1 == w.q2:
+        raise FemsegError("wedge.q2", "no feed step", f"a rate other than q1 = {w.q1:g} mm^2/s")
+    delta = h.delta or 10.0 * model.d_bar
+    gamma_bar = h.k * w.q1 / (2.0 * delta**2)
+    D = h.D or groups.diffusion_from_shear(gamma_bar, model.d_bar, C_D=h.C_diffusion)
+    W = model.W
+    if w.alpha_w is not None:
+        from femseg.kinematics.modulated import front_constant
+
+        C = front_constant(w.q1, w.q2, w.alpha_1, w.alpha_w)
+        A = p.front.A or 0.5 * C
+        alpha_w = w.alpha_w
+    else:
+        if p.front.A is None and p.front.C is None:
+            t_reach = max(w.times) if max(w.times) > 0 else p.front.t_reach
+            C = W**2 / t_reach
+            A = 0.5 * C
+        else:
+            A, C = _front_parameters(p, W)
+        tan_w = math.tan(math.radians(w.alpha_1)) + 2.0 * (w.q2 - w.q1) / C
+        alpha_w = math.degrees(math.atan(tan_w))
+    return WedgeSetup(q1=w.q1, q2=w.q2, delta=delta, D=D, A=A, C=C, alpha_1=w.alpha_1,
+                      alpha_w=alpha_w, Lambda=model.S_ls * W / delta**2,
+                      Pe=groups.peclet_heap(w.q1, delta, D, W))
+
+
+def steady_heap_state(model: ModulatedModel, ws: WedgeSetup, *, n_z: int, comm: MPI.Comm
+                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The steady q1 layer by the heap scene's x~-march (:func:`femseg.scenes.heap.march_heap`).
+
+    Returns ``(x~ stations, z~ nodes, c (nz + 1, m, n), deposit c_bottom (m, n))`` on every rank.
+    """
+    from femseg.kinematics.heap import BoundedHeapKinematics
+    from femseg.mixture import Mixture
+    from femseg.scenes import heap
+
+    mix = Mixture.discrete(model.sizes, model.fractions, property="size",
+                           d0=float(model.sizes.max()))
+    hm = heap.HeapModel(mixture=mix, a=model.a, weights=np.ones(model.n),
+                        kinematics=BoundedHeapKinematics(k=model.k),
+                        Lambda=ws.Lambda * model.kappa, Pe=ws.Pe, groups={})
+    numerics = validate({"numerics": {"n_z": n_z, "dx": 1.0 / n_z, "scheme": "cn"}},
+                        heap.SCHEMA).numerics
+    sol = heap.march_heap(hm, numerics)
+    grid = comm.bcast(sol.grid_species if comm.rank == 0 else None, root=0)
+    return sol.grid_x, sol.grid_z, grid, sol.c_bottom
+
+
+def _wedge_initial(system, domain, ws: WedgeSetup, state, geometry) -> np.ndarray:
+    """Layer: the steady field at (x/W, (z - h0)/delta); bed: the steady deposit c(x/W, -1)."""
+    from scipy.interpolate import RegularGridInterpolator
+
+    xs, zs, grid, c_bottom = state
+    xz = system.V.tabulate_dof_coordinates()[:, :2]
+    xt = np.clip(xz[:, 0] / geometry.W, 0.0, 1.0)
+    zt = (xz[:, 1] - geometry.h0) / geometry.delta
+    C = np.empty((xz.shape[0], system.n))
+    in_layer = zt >= -1.0 - 1e-9
+    for i in range(system.n):
+        f = RegularGridInterpolator((zs, xs), grid[:, :, i], bounds_error=False, fill_value=None)
+        C[in_layer, i] = f(np.column_stack([np.clip(zt[in_layer], -1.0, 0.0), xt[in_layer]]))
+        C[~in_layer, i] = np.interp(xt[~in_layer], xs, c_bottom[:, i])
+    C = np.clip(C, 0.0, None)
+    return C / C.sum(axis=1, keepdims=True)
+
+
+def _wedge_snapshot(problem, kin, out: OutputDir, label: str, t: float, ws: WedgeSetup,
+                    p: Params) -> dict[str, Any]:
+    """Concentration map over layer and bed, the surface h(x, t) and the measured front."""
+    system = problem.system
+    comm = system.comm
+    owned = system.n_owned
+    xz = system.V.tabulate_dof_coordinates()[:owned, :2]
+    parts = comm.gather((xz, system.C_old[:owned, 0].copy()), root=0)
+    h = kin.surface(problem.domain)
+    g = kin.geometry
+    h1 = g.h0 + ws.q1 * t / g.W  # the undisturbed q1 heap rises uniformly
+    dev = np.abs(h - h1)
+    moved = np.flatnonzero(dev > 1e-6 * max(float(dev.max()), 1e-300) + 1e-9)
+    front = float(g.x_columns[moved[-1]]) if moved.size else 0.0
+    if comm.rank == 0:
+        pts = np.concatenate([a for a, _ in parts])
+        vals = np.concatenate([b for _, b in parts])
+        if p.outputs.profiles:
+            out.write_csv(f"wedge/c_small_{label}.csv", ["x", "z", "c_small"],
+                          np.column_stack([pts, vals]))
+        if p.outputs.figures:
+            fig = new_figure(figsize=(7.0, 2.8))
+            ax = fig.add_subplot()
+            art = ax.tripcolor(pts[:, 0], pts[:, 1], vals, shading="gouraud", cmap="gray",
+                               vmin=0.0, vmax=1.0)
+            ax.plot(g.x_columns, h, "r-", lw=0.6)
+            ax.plot(g.x_columns, h - g.delta, "r--", lw=0.6)
+            ax.axvline(min(math.sqrt(ws.C * t), g.W), color="c", lw=0.6, ls=":")
+            fig.colorbar(art, ax=ax, label="c_small")
+            ax.set_xlabel("x (mm)")
+            ax.set_ylabel("z (mm)")
+            ax.set_title(f"t = {t:g} s (q {ws.q1:g} -> {ws.q2:g} mm^2/s); dotted: sqrt(C t)",
+                         fontsize=9)
+            out.save_figure(f"wedge/map_{label}.png", fig)
+    return {"t": t, "surface": h.tolist(), "front_measured_mm": front,
+            "front_sqrt_Ct_mm": min(math.sqrt(ws.C * t), g.W)}
+
+
+def _fed_problem_class():
+    from femseg.problem import MovingProblem
+
+    class FedProblem(MovingProblem):
+        """A MovingProblem whose volume ledger also books a feed entering with a known c_in.
+
+        ``MovingProblem`` books the declared flux of its ``flux_groups`` with the solution's c
+        (right for outflow); the wedge's inflow through x = 0 carries the feed composition, so
+        its volume per step, dt q(0, t_assembly) f_i (the inflow of the P2 stream function, an
+        exact discrete identity), is booked here as a negative outflow ``"feed"``.
+        """
+
+        def __init__(self, domain, *, feed, feed_rate, **kwargs) -> None:
+            super().__init__(domain, **kwargs)
+            self._feed, self._feed_rate = np.asarray(feed, float), feed_rate
+
+        def start_ledger(self):
+            ledger = super().start_ledger()
+            ledger.outflow["feed"] = np.zeros(self.system.n)
+            return ledger
+
+        def accept(self, t_new: float, *, final: bool = True) -> None:
+            t, h, scheme = self._pending
+            if self.ledger is not None:
+                self.ledger.outflow["feed"] -= h * self._feed_rate(
+                    assembly_time(t, h, scheme)) * self._feed
+            super().accept(t_new, final=final)
+
+    return FedProblem
+
+
+def _run_wedge(p: Params, model: ModulatedModel, out: OutputDir, summary: Summary, *,
+               comm: MPI.Comm, quiet: bool, resume: bool) -> dict[str, Any]:
+    from femseg.kinematics.modulated import WedgeKinematics
+    from femseg.meshes.wedge import WedgeGeometry, build_wedge_mesh
+    from femseg.species import PicardOptions, SpeciesSystem
+
+    _FedProblem = _fed_problem_class()
+    w, nm = p.wedge, p.numerics
+    ws = wedge_setup(p, model)
+    times = sorted(set(w.times))
+    t_end = times[-1]
+    if t_end <= 0.0:
+        raise FemsegError("wedge.times", "the run needs a positive output time", "> 0 s")
+    flux = PropagatingFlux(feed=ConstantFeed(q=ws.q2), W=model.W, A=ws.A, C=ws.C,
+                           n_cells=p.front.n_cells, t_end=t_end, q_initial=ws.q1)
+    geometry = WedgeGeometry(W=model.W, delta=ws.delta, bed=w.bed_depth * ws.delta, nx=w.nx,
+                             n_layer=w.n_layer, n_bed=w.n_bed,
+                             bump=None if w.layer_bump == 1.0 else w.layer_bump)
+    domain = build_wedge_mesh(geometry, comm=comm)
+    kin = WedgeKinematics(flux.flux, geometry, k=model.k, diffusivity=ws.D)
+    S = model.S_ls * model.kappa  # mm, w_p = gamma_dot sum_j S_ij c_j (eq. 3.6)
+    scheme = nm.scheme
+
+    def build_system(dom, ale):
+        terms = TransportTerms(
+            velocity=kin.velocity, shear_rate=kin.shear_rate, normal=kin.normal,
+            diffusivity=kin.diffusivity, diffusion="normal", layer_indicator=kin.layer_indicator,
+            dx=dom.dx(degree=nm.quadrature_degree), ds=dom.ds(degree=max(2, nm.quadrature_degree)),
+            inflow=dom.boundary_ids("inlet_layer"), mesh_velocity=ale.velocity, supg="bulk",
+            supg_time_term=True)
+        return SpeciesSystem(fem.functionspace(dom.mesh, ("Lagrange", 1)), terms, segregation=S,
+                             scheme=scheme, dt=fem.Constant(dom.mesh, w.dt), with_inflow=True,
+                             picard=PicardOptions(sweeps=nm.picard_sweeps or None,
+                                                  tol=nm.picard_tol,
+                                                  max_iterations=nm.picard_max),
+                             closure=nm.closure, split=True, quadrature_degree=nm.quadrature_degree,
+                             prefix="wedge", precondition_with_base=True,
+                             petsc_options=WEDGE_PETSC)
+
+    def move(dom, t_old: float, t_new: float) -> np.ndarray:
+        h_old = kin.surface(dom)
+        rate = kin.rise_rate(assembly_time(t_old, t_new - t_old, scheme))
+        x = dom.mesh.geometry.x[:, :2].copy()
+        x[:, 1] = geometry.positions(kin._nodes, h_old + (t_new - t_old) * rate)
+        return x
+
+    feed_rate = lambda t: float(flux.flux(np.array([0.0]), t)[0])  # noqa: E731
+    problem = _FedProblem(domain, kinematics=kin, build_system=build_system, move=move,
+                          feed=model.fractions, feed_rate=feed_rate)
+    system = problem.system
+    system.inflow[:] = np.tile(model.fractions, (system.n_local, 1))
+    state: dict[str, Any] = {"c_min": 1.0, "c_max": 0.0, "sum_drift": 0.0, "front": []}
+    ckpt = Path(out.file("checkpoint"))
+    resuming = resume and any(ckpt.glob("step_*.npz"))
+    if not resuming:
+        initial = steady_heap_state(model, ws, n_z=w.march_nz, comm=comm)
+        system.set_state(_wedge_initial(system, domain, ws, initial, geometry))
+        problem.start_ledger()
+        lo, hi = system.bounds(system.C_old)
+        state.update(c_min=lo, c_max=hi)
+    snapshots: dict[str, Any] = {}
+
+    def on_step(stepper):
+        lo, hi = system.bounds(system.C_old)
+        h = kin.surface(problem.domain)
+        t = stepper.t
+        dev = np.abs(h - (geometry.h0 + ws.q1 * t / geometry.W))
+        moved = np.flatnonzero(dev > 1e-6 * max(float(dev.max()), 1e-300) + 1e-9)
+        state["front"].append([t, float(geometry.x_columns[moved[-1]]) if moved.size else 0.0])
+        state.update(c_min=min(state["c_min"], lo), c_max=max(state["c_max"], hi),
+                     sum_drift=max(state["sum_drift"], system.sum_drift(system.C_old)))
+
+    def on_output(k, t, stepper):
+        label = f"t{t:g}s"
+        snapshots[label] = _wedge_snapshot(problem, kin, out, label, t, ws, p)
+        summary.set(progress={"t": t, **stepper.counters})
+        summary.flush()
+        bar.update(t=f"{t:g}")
+        return False
+
+    policy = CheckpointPolicy(directory=ckpt, every=p.run.checkpoint_every,
+                              config_hash=_config_hash(p))
+    stepper = TimeStepper(problem, StepControl(scheme=scheme, dt=w.dt), checkpoint=policy,
+                          state_getter=lambda: ({}, dict(state)),
+                          state_setter=lambda arrays, meta: state.update(meta))
+    with Progress(len(times), comm=comm, enabled=False if quiet else None,
+                  label="modulated heap (wedge)") as bar:
+        stats = stepper.run(t_end, outputs=times, on_output=on_output, on_step=on_step,
+                            resume=resume)
+    budget = problem.budget_error()
+    ledger = problem.ledger
+    front = np.array(state["front"]).reshape(-1, 2)
+    if comm.rank == 0 and front.size:
+        if p.outputs.profiles:
+            out.write_csv("wedge/front.csv", ["t", "x_f_measured", "sqrt_Ct"],
+                          np.column_stack([front, np.minimum(np.sqrt(ws.C * front[:, 0]),
+                                                             geometry.W)]))
+        if p.outputs.figures:
+            fig = new_figure(figsize=(5.0, 3.2))
+            ax = fig.add_subplot()
+            ax.plot(np.sqrt(ws.C * front[:, 0]), front[:, 1], "k.", ms=2,
+                    label="surface departs from the q1 heap")
+            ax.plot([0, geometry.W], [0, geometry.W], "r-", lw=0.8, label="x_f = sqrt(C t)")
+            ax.set_xlabel("sqrt(C t) (mm)")
+            ax.set_ylabel("front position (mm)")
+            ax.legend(fontsize=7)
+            out.save_figure("wedge/front.png", fig)
+            fig = new_figure(figsize=(6.0, 3.0))
+            ax = fig.add_subplot()
+            for label, snap in snapshots.items():
+                ax.plot(geometry.x_columns, snap["surface"], label=label)
+            ax.set_xlabel("x (mm)")
+            ax.set_ylabel("surface h (mm)")
+            ax.legend(fontsize=7)
+            out.save_figure("wedge/surface.png", fig)
+    tol = nm.bounds_tol
+    inflow = -ledger.outflow["feed"]
+    return {
+        "wedge": ws.as_dict(), "reach_time_s": flux.reach_time, "solver": stats,
+        "mesh": {"cells": domain.num_cells, "nx": w.nx, "n_layer": w.n_layer, "n_bed": w.n_bed,
+                 "bed_depth_mm": geometry.bed},
+        "snapshots": snapshots,
+        "budget": {"initial": ledger.initial, "fed": inflow, "in_domain": problem.volumes(),
+                   "relative_error": budget, "worst": float(budget.max()),
+                   "fed_expected": float(ws.q2 * t_end) * model.fractions},
+        "concentration": {"min": state["c_min"], "max": state["c_max"]},
+        "sum_drift": state["sum_drift"],
+        "checks": {
+            "bounds": {"ok": state["c_min"] >= -tol and state["c_max"] <= 1 + tol,
+                       "value": [state["c_min"], state["c_max"]], "limit": [-tol, 1 + tol],
+                       "hint": "more cells (wedge.n_layer, wedge.nx) or a smaller wedge.dt"},
+            "sum": {"ok": state["sum_drift"] <= 1e-6, "value": state["sum_drift"],
+                    "limit": 1e-6, "hint": "closure = eliminate"},
+            "budget": {"ok": float(budget.max()) <= 1e-8, "value": float(budget.max()),
+                       "limit": 1e-8, "hint": "a tighter linear solver tolerance"},
+        },
+    }

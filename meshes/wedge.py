@@ -59,6 +59,9 @@ class WedgeGeometry:
         bump: gmsh "Bump" coefficient of the layer's vertical lines (< 1 clusters the rows
             towards the surface and the layer bottom, where the segregation boundary layers
             are; None: uniform rows).
+        bed_ratio: geometric growth of the band's rows away from the layer bottom (1: uniform),
+            so the band's first rows match the fine bottom rows of the layer where the freshly
+            deposited (sharp) material enters the bed.
     """
 
     W: float
@@ -69,6 +72,7 @@ class WedgeGeometry:
     n_bed: int
     h0: float = 0.0
     bump: float | None = None
+    bed_ratio: float = 1.0
 
     def __post_init__(self) -> None:
         require_positive("heap.W", self.W)
@@ -77,6 +81,7 @@ class WedgeGeometry:
         require_int("wedge.nx", self.nx, 1)
         require_int("wedge.n_layer", self.n_layer, 1)
         require_int("wedge.n_bed", self.n_bed, 1)
+        require_positive("wedge.bed_ratio", self.bed_ratio)
 
     @property
     def z_bottom(self) -> float:
@@ -129,8 +134,9 @@ def build_wedge_mesh(geometry: WedgeGeometry, *, comm: MPI.Comm = MPI.COMM_WORLD
                                                        inlet_layer])])
         for line in (bottom, interface, surface):
             geo.mesh.setTransfiniteCurve(line, g.nx + 1)
-        for line in (end_bed, inlet_bed):
-            geo.mesh.setTransfiniteCurve(line, g.n_bed + 1)
+        # end_bed runs bottom -> interface, inlet_bed interface -> bottom
+        geo.mesh.setTransfiniteCurve(end_bed, g.n_bed + 1, "Progression", 1.0 / g.bed_ratio)
+        geo.mesh.setTransfiniteCurve(inlet_bed, g.n_bed + 1, "Progression", g.bed_ratio)
         for line in (end_layer, inlet_layer):
             if g.bump is None:
                 geo.mesh.setTransfiniteCurve(line, g.n_layer + 1)

@@ -577,15 +577,19 @@ class WedgeKinematics:
         geometry: the wedge geometry (:class:`femseg.meshes.wedge.WedgeGeometry`).
         k: velocity profile constant.
         diffusivity: D in the layer (mm^2/s).
+        bed_diffusivity: D in the bed (mm^2/s; default 0, the static deposit).
     """
 
     diffusion = "normal"
 
-    def __init__(self, flux, geometry, *, k: float = HEAP_K_DEFAULT, diffusivity: float) -> None:
+    def __init__(self, flux, geometry, *, k: float = HEAP_K_DEFAULT, diffusivity: float,
+                 bed_diffusivity: float = 0.0) -> None:
         self.flux = flux
         self.geometry = geometry
         self.k = float(k)
         self.D = require_positive("heap.D", diffusivity, units="mm^2/s")
+        self.D_bed = require_range("wedge.bed_diffusion", bed_diffusivity, 0.0, None,
+                                   units="mm^2/s")
         self._mesh = None
         self.x = geometry.x_columns
         self.dx = geometry.W / geometry.nx
@@ -609,6 +613,11 @@ class WedgeKinematics:
         s = x / self.dx - a
         inner = self.dx * (rate[a] * s + 0.5 * (rate[a + 1] - rate[a]) * s**2)
         return q0 - cumulative[a] - inner
+
+    @property
+    def nodes(self):
+        """Column and layer/bed fractions of the local geometry nodes (as built)."""
+        return self._nodes
 
     def surface(self, domain) -> np.ndarray:
         """Current surface height of every column (all ranks), from the mesh geometry."""
@@ -636,7 +645,8 @@ class WedgeKinematics:
         self._h = fem.Function(V1, name="h_h")
         self.layer_indicator = domain.indicator("layer")
         D = fem.Function(self.layer_indicator.function_space, name="D")
-        D.x.array[:] = self.D * self.layer_indicator.x.array
+        chi = self.layer_indicator.x.array
+        D.x.array[:] = self.D * chi + self.D_bed * (1.0 - chi)
         self.diffusivity = D
         self.normal = ufl.as_vector((0.0, 1.0))
         X = ufl.SpatialCoordinate(domain.mesh)

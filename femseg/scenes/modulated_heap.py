@@ -112,7 +112,6 @@ __all__ = [
     "stratified_heap",
 ]
 
-WEDGE_PETSC = None
 MODELS = ("switching", "propagating", "wedge")
 FEEDS = ("phases", "ramp", "sine", "trace")
 
@@ -199,9 +198,16 @@ SCHEMA = Section(
               doc="output times (the last one ends the run)"),
         Field("nx", int, default=138, lo=4, hi=20000, doc="columns along the heap"),
         Field("n_layer", int, default=12, lo=2, hi=1000, doc="cells across the layer"),
-        Field("n_bed", int, default=16, lo=1, hi=1000, doc="cells across the bed band"),
+        Field("n_bed", int, default=40, lo=1, hi=1000,
+              doc="cells across the bed band (the deposit drifts through them relative to the "
+                  "moving nodes: keep them fine)"),
         Field("layer_bump", float, default=0.15, lo=0.0, hi=1.0, lo_open=True,
               doc="gmsh Bump coefficient of the layer rows (< 1: finer at surface and bottom)"),
+        Field("bed_diffusion", float, default=0.0, lo=0.0, hi=1.0,
+              doc="diffusivity in the bed band as a fraction of the layer's D (a numerical "
+                  "regularisation of the static deposit's relative motion; 0: none)"),
+        Field("bed_ratio", float, default=1.0, lo=1.0, hi=2.0,
+              doc="growth of the bed-band rows away from the layer bottom (1: uniform)"),
         Field("bed_depth", float, default=4.0, lo=0.0, lo_open=True,
               doc="bed band below the layer, in delta (must hold what a negative wedge erodes)"),
         Field("dt", float, default=0.005, units="s", lo=0.0, lo_open=True, doc="time step"),
@@ -1779,26 +1785,45 @@ def _fed_problem_class():
     return FedProblem
 
 
-def _run_wedge(p: Params, model: ModulatedModel, out: OutputDir, summary: Summary, *,
-               comm: MPI.Comm, quiet: bool, resume: bool) -> dict[str, Any]:
+@dataclass(slots=True)
+class WedgeRun:
+    """The parts of a wedge run (see :func:`build_wedge_problem`)."""
+
+    problem: Any
+    kinematics: Any
+    geometry: Any
+    setup: WedgeSetup
+    flux: PropagatingFlux
+    times: list[float]
+
+
+def build_wedge_problem(p: Params, model: ModulatedModel, *, comm: MPI.Comm) -> WedgeRun:
+    """Mesh, flux, kinematics, mesh motion and species system of the wedge (not yet stepped).
+
+    The species start uninitialised; :func:`_run_wedge` sets the steady q1 heap.
+    """
     from femseg.kinematics.modulated import WedgeKinematics
     from femseg.meshes.wedge import WedgeGeometry, build_wedge_mesh
     from femseg.species import PicardOptions, SpeciesSystem
 
-    _FedProblem = _fed_problem_class()
+    fed_problem = _fed_problem_class()
     w, nm = p.wedge, p.numerics
     ws = wedge_setup(p, model)
     times = sorted(set(w.times))
     t_end = times[-1]
     if t_end <= 0.0:
         raise FemsegError("wedge.times", "the run needs a positive output time", "> 0 s")
+    if nm.scheme not in ("euler", "cn"):
+        raise FemsegError("numerics.scheme", "the wedge assembles on the midpoint", "euler, cn")
     flux = PropagatingFlux(feed=ConstantFeed(q=ws.q2), W=model.W, A=ws.A, C=ws.C,
                            n_cells=p.front.n_cells, t_end=t_end, q_initial=ws.q1)
     geometry = WedgeGeometry(W=model.W, delta=ws.delta, bed=w.bed_depth * ws.delta, nx=w.nx,
                              n_layer=w.n_layer, n_bed=w.n_bed,
-                             bump=None if w.layer_bump == 1.0 else w.layer_bump)
+                             bump=None if w.layer_bump == 1.0 else w.layer_bump,
+                             bed_ratio=w.bed_ratio)
     domain = build_wedge_mesh(geometry, comm=comm)
-    kin = WedgeKinematics(flux.flux, geometry, k=model.k, diffusivity=ws.D)
+    kin = WedgeKinematics(flux.flux, geometry, k=model.k, diffusivity=ws.D,
+                          bed_diffusivity=w.bed_diffusion * ws.D)
     S = model.S_ls * model.kappa  # mm, w_p = gamma_dot sum_j S_ij c_j (eq. 3.6)
     scheme = nm.scheme
 
@@ -1806,7 +1831,8 @@ def _run_wedge(p: Params, model: ModulatedModel, out: OutputDir, summary: Summar
         terms = TransportTerms(
             velocity=kin.velocity, shear_rate=kin.shear_rate, normal=kin.normal,
             diffusivity=kin.diffusivity, diffusion="normal", layer_indicator=kin.layer_indicator,
-            dx=dom.dx(degree=nm.quadrature_degree), ds=dom.ds(degree=max(2, nm.quadrature_degree)),
+            dx=dom.dx(degree=nm.quadrature_degree),
+            ds=dom.ds(degree=max(2, nm.quadrature_degree)),
             inflow=dom.boundary_ids("inlet_layer"), mesh_velocity=ale.velocity, supg="bulk",
             supg_time_term=True)
         return SpeciesSystem(fem.functionspace(dom.mesh, ("Lagrange", 1)), terms, segregation=S,
@@ -1814,22 +1840,36 @@ def _run_wedge(p: Params, model: ModulatedModel, out: OutputDir, summary: Summar
                              picard=PicardOptions(sweeps=nm.picard_sweeps or None,
                                                   tol=nm.picard_tol,
                                                   max_iterations=nm.picard_max),
-                             closure=nm.closure, split=True, quadrature_degree=nm.quadrature_degree,
-                             prefix="wedge", precondition_with_base=True,
-                             petsc_options=WEDGE_PETSC)
+                             closure=nm.closure, split=True,
+                             quadrature_degree=nm.quadrature_degree, prefix="wedge",
+                             precondition_with_base=True)
 
     def move(dom, t_old: float, t_new: float) -> np.ndarray:
         h_old = kin.surface(dom)
         rate = kin.rise_rate(assembly_time(t_old, t_new - t_old, scheme))
         x = dom.mesh.geometry.x[:, :2].copy()
-        x[:, 1] = geometry.positions(kin._nodes, h_old + (t_new - t_old) * rate)
+        x[:, 1] = geometry.positions(kin.nodes, h_old + (t_new - t_old) * rate)
         return x
 
     feed_rate = lambda t: float(flux.flux(np.array([0.0]), t)[0])  # noqa: E731
-    problem = _FedProblem(domain, kinematics=kin, build_system=build_system, move=move,
+    problem = fed_problem(domain, kinematics=kin, build_system=build_system, move=move,
                           feed=model.fractions, feed_rate=feed_rate)
+    problem.system.inflow[:] = np.tile(model.fractions, (problem.system.n_local, 1))
+    return WedgeRun(problem=problem, kinematics=kin, geometry=geometry, setup=ws, flux=flux,
+                    times=times)
+
+
+def _run_wedge(p: Params, model: ModulatedModel, out: OutputDir, summary: Summary, *,
+               comm: MPI.Comm, quiet: bool, resume: bool) -> dict[str, Any]:
+    w, nm = p.wedge, p.numerics
+    parts = build_wedge_problem(p, model, comm=comm)
+    problem, kin, geometry, ws, flux = (parts.problem, parts.kinematics, parts.geometry,
+                                        parts.setup, parts.flux)
+    times = parts.times
+    t_end = times[-1]
+    scheme = nm.scheme
+    domain = problem.domain
     system = problem.system
-    system.inflow[:] = np.tile(model.fractions, (system.n_local, 1))
     state: dict[str, Any] = {"c_min": 1.0, "c_max": 0.0, "sum_drift": 0.0, "front": []}
     ckpt = Path(out.file("checkpoint"))
     resuming = resume and any(ckpt.glob("step_*.npz"))

@@ -1,0 +1,191 @@
+"""Wedge front on a moving mesh (figs. 4.6-4.7): mesh, kinematics of MOVING.md sec. 2 and
+eq. E.1, exact surface streamline relative to the mesh, budgets with erosion, front position,
+resume; small meshes, serial and 2 ranks."""
+
+import dolfinx_solver  # noqa: F401  (must precede dolfinx)
+
+import math
+
+import numpy as np
+import pytest
+import ufl
+from dolfinx import fem
+from mpi4py import MPI
+
+from femseg.ale import AleGeometry
+from femseg.config import validate
+from femseg.kinematics.modulated import ConstantFeed, PropagatingFlux, WedgeKinematics
+from femseg.meshes.wedge import WedgeGeometry, build_wedge_mesh
+from femseg.output import OutputDir
+from femseg.scenes import modulated_heap as mh
+from femseg.timestepping import StepControl, TimeStepper
+
+GEOMETRY = WedgeGeometry(W=690.0, delta=12.5, bed=50.0, nx=23, n_layer=8, n_bed=4, bump=0.3)
+NO_OUTPUTS = {"fields": False, "profiles": False, "figures": False}
+
+
+def _scene(q2=1200.0, times=(0.0, 0.2, 0.4), **wedge):
+    # bounds are not checked at this coarse size (the scene's own check would fail the run:
+    # an 8 x 4 cell layer and bed under-resolve the segregation boundary layers)
+    raw = {"phase": [{"q": 3500.0, "t": 1.0}], "run": {"model": "wedge", "checkpoint_every": 8},
+           "numerics": {"bounds_tol": 0.5},
+           "wedge": {"q1": 3500.0, "q2": q2, "times": list(times), "nx": 23, "n_layer": 8,
+                     "n_bed": 4, "dt": 0.025, "march_nz": 60, **wedge},
+           "outputs": NO_OUTPUTS}
+    return validate(raw, mh.SCHEMA)
+
+
+def _integral(form):
+    return MPI.COMM_WORLD.allreduce(fem.assemble_scalar(fem.form(form)), op=MPI.SUM)
+
+
+def test_mesh_parts_and_vertical_node_motion():
+    g = GEOMETRY
+    d = build_wedge_mesh(g)
+    assert set(d.regions) == {"layer", "bed"} and set(d.interfaces) == {"layer_bottom"}
+    assert d.num_cells == 2 * g.nx * (g.n_layer + g.n_bed)
+    x = d.mesh.geometry.x
+    nodes = g.nodes(x)
+    assert np.allclose(g.positions(nodes, np.full(g.nx + 1, g.h0)), x[:, 1], atol=1e-12)
+    h = 3.0 * np.sin(g.x_columns / 100.0) + 10.0
+    z = g.positions(nodes, h)
+    top = nodes.in_layer & (nodes.fraction == 0.0)
+    bottom = nodes.in_layer & (nodes.fraction == 1.0)
+    assert np.allclose(z[top], h[nodes.column[top]]) and np.allclose(
+        z[bottom], h[nodes.column[bottom]] - g.delta)
+    band = ~nodes.in_layer & (nodes.fraction == 0.0)
+    assert np.allclose(z[band], g.z_bottom)  # the band bottom stays put
+    length = _integral(1.0 * d.ds(degree=1)(d.boundary_ids("surface")[0]))
+    assert math.isclose(length, g.W, rel_tol=1e-12)
+
+
+def _kinematics(flux, ale_step=None):
+    g = GEOMETRY
+    d = build_wedge_mesh(g)
+    kin = WedgeKinematics(flux, g, diffusivity=4.0)
+    kin.update(0.0, d)
+    return d, kin
+
+
+def test_constant_feed_gives_eq_E1_and_a_uniform_rise():
+    """q = q1 (1 - x/W): dh/dt = q1/W at every column, Q_h = q exactly, and psi at every P2 dof
+    is the lab-frame stream function of eq. (E.1), q1 (1 - x/W) G((z - h)/delta)."""
+    q1, g = 3500.0, GEOMETRY
+    flux = PropagatingFlux(feed=ConstantFeed(q=q1), W=g.W, A=1e4, n_cells=20)
+    d, kin = _kinematics(flux.flux)
+    assert np.allclose(kin.rise_rate(0.3), q1 / g.W, rtol=1e-12)
+    x = np.linspace(0.0, g.W, 77)
+    assert np.allclose(kin.column_flux(0.3, x), q1 * (1 - x / g.W), rtol=0, atol=1e-9)
+    xz = kin.flow.dof_coordinates()
+    k = 2.3
+    zeta = (xz[:, 1] - g.h0) / g.delta
+    inside = zeta >= -1.0
+    exact = np.where(inside, q1 * (1 - xz[:, 0] / g.W) * (np.exp(k * np.clip(zeta, -1, 0))
+                                                          - math.exp(-k)) / (1 - math.exp(-k)),
+                     0.0)
+    assert np.abs(kin.flow.psi.x.array - exact).max() < 1e-9 * q1
+    # inflow q1 through x = 0 in the layer, no flow in the bed
+    n = ufl.FacetNormal(d.mesh)
+    ds = d.ds(degree=2)
+    inflow = -_integral(ufl.dot(kin.velocity, n) * ds(d.boundary_ids("inlet_layer")[0]))
+    assert math.isclose(inflow, q1, rel_tol=1e-12)
+    bed_speed = _integral(ufl.dot(kin.velocity, kin.velocity) * (1 - kin.layer_indicator)
+                          * d.dx(degree=2))
+    assert bed_speed < 1e-20
+
+
+@pytest.mark.parametrize("q2", [6500.0, 1200.0])
+def test_surface_is_an_exact_streamline_relative_to_the_mesh(q2):
+    """On the midpoint configuration of a step, (u - u_m).n = 0 on every surface facet (to round
+    off), the end wall carries no flow, and the layer bottom carries the deposition rate:
+    int (u - u_m).n over the interface = q(0, t) - (surface uptake) = 0 in total balance."""
+    g = GEOMETRY
+    flux = PropagatingFlux(feed=ConstantFeed(q=q2), W=g.W, A=5e4, n_cells=40, t_end=1.0,
+                           q_initial=3500.0)
+    d, kin = _kinematics(flux.flux)
+    ale = AleGeometry(d.mesh)
+    t, dt = 0.1, 0.02
+    x_new = d.mesh.geometry.x[:, :2].copy()
+    x_new[:, 1] = g.positions(kin.nodes, kin.surface(d) + dt * kin.rise_rate(t + dt / 2))
+    ale.begin_step(x_new, dt, "cn")
+    kin.update(t + dt / 2, d)
+    n = ufl.FacetNormal(d.mesh)
+    rel = ufl.dot(kin.velocity - ale.velocity, n)
+    ds = d.ds(degree=4)
+    leak = _integral(rel**2 * ds(d.boundary_ids("surface")[0]))
+    uptake = _integral(ufl.dot(ale.velocity, n) * ds(d.boundary_ids("surface")[0]))
+    assert leak < 1e-24 * q2**2 and math.isclose(uptake, q2, rel_tol=1e-10)
+    wall = _integral(ufl.dot(kin.velocity, n)**2 * ds(d.boundary_ids("end_layer")[0]))
+    assert wall < 1e-20 * q2**2
+    # MOVING.md sec. 2: deposition where the surface rises, erosion where it falls
+    rate = kin.rise_rate(t + dt / 2)
+    assert (rate[0] > 0) == (q2 > 3500.0) and np.all(np.isfinite(rate))
+
+
+def test_wedge_budget_with_erosion_sum_and_front():
+    """Fast -> slow (fig. 4.7 direction): the surface near the feed falls (erosion), the volume
+    ledger closes per species to 1e-8 with the feed booked at c_in, sum c = 1, and the measured
+    front stays within one column of sqrt(C t)."""
+    p = _scene()
+    model = mh.build_model(p)
+    run = mh.build_wedge_problem(p, model, comm=MPI.COMM_WORLD)
+    problem, kin, g = run.problem, run.kinematics, run.geometry
+    initial = mh.steady_heap_state(model, run.setup, n_z=60, comm=MPI.COMM_WORLD)
+    problem.system.set_state(mh._wedge_initial(problem.system, problem.domain, run.setup,
+                                               initial, g))
+    problem.start_ledger()
+    h0 = kin.surface(problem.domain)
+    fronts = []
+
+    def on_step(stepper):
+        h = kin.surface(problem.domain)
+        dev = np.abs(h - (g.h0 + 3500.0 * stepper.t / g.W))
+        moved = np.flatnonzero(dev > 1e-6 * dev.max() + 1e-9)
+        fronts.append((stepper.t, g.x_columns[moved[-1]]))
+
+    TimeStepper(problem, StepControl(scheme="cn", dt=0.025)).run(0.4, on_step=on_step)
+    budget = problem.budget_error()
+    assert budget.max() < 1e-8, budget
+    assert problem.system.sum_drift() < 1e-14
+    h = kin.surface(problem.domain)
+    assert h[0] < h0[0] - 0.5  # the negative wedge erodes the deposit near the feed (0.84 mm)
+    fed = -problem.ledger.outflow["feed"]
+    assert np.allclose(fed, 1200.0 * 0.4 * model.fractions, rtol=1e-12)
+    dx = g.W / g.nx
+    for t, x_f in fronts:
+        assert abs(x_f - min(math.sqrt(run.setup.C * t), g.W)) <= dx + 1e-9
+
+
+def test_wedge_scene_resume_matches_uninterrupted(mpi_tmp_path, monkeypatch):
+    comm = MPI.COMM_WORLD
+    p = _scene(q2=6500.0, times=(0.0, 0.3))
+    straight = OutputDir.create(mpi_tmp_path / "straight", comm=comm)
+    summary = mh.run(p, straight, comm=comm, quiet=True)
+    assert summary["status"] == "complete", summary.get("error")
+    assert summary["budget"]["worst"] < 1e-8
+
+    class Kill(Exception):
+        pass
+
+    from femseg import timestepping
+
+    original = timestepping.TimeStepper._checkpoint
+
+    def checkpoint_then_die(self):
+        original(self)
+        if self.checkpoints_written == 1:
+            raise Kill
+
+    monkeypatch.setattr(timestepping.TimeStepper, "_checkpoint", checkpoint_then_die)
+    killed = OutputDir.create(mpi_tmp_path / "killed", comm=comm)
+    with pytest.raises(Kill):
+        mh.run(p, killed, comm=comm, quiet=True)
+    monkeypatch.undo()
+    resumed = mh.run(p, OutputDir(killed.path, comm), comm=comm, quiet=True, resume=True)
+    assert resumed["solver"]["resumed_from"] is not None
+    a = np.asarray(summary["budget"]["in_domain"])
+    b = np.asarray(resumed["budget"]["in_domain"])
+    assert np.abs(a - b).max() < 1e-10 * a.max()
+    sa = summary["snapshots"]["t0.3s"]["surface"]
+    sb = resumed["snapshots"]["t0.3s"]["surface"]
+    assert np.abs(np.subtract(sa, sb)).max() < 1e-10

@@ -261,8 +261,15 @@ SCHEMA = Section(
         Field("grading", float, default=0.8, lo=0.0, hi=0.9,
               doc="cells across the layer graded towards surface and bottom: "
                   "z = -1 + s - a sin(2 pi s)/(2 pi), cells (1 -+ a) h at the ends/centre"),
+        Field("preconditioner", str, default="base", choices=("base", "species", "lu"),
+              doc="GMRES with ILU of the segregation-free step operator, built once per dt "
+                  "(fast); ILU of each species' operator; or a direct LU solve (robust when "
+                  "segregation dominates, Lambda Pe >> 1)"),
         Field("bounds_tol", float, default=1e-3, lo=0.0, lo_open=True, hi=0.5,
               doc="the run fails if a concentration leaves [-tol, 1 + tol]"),
+        Field("linearisation", str, default="newton", choices=("newton", "picard"),
+              doc="two species, eliminated closure: Newton on the flux gamma S c (1 - c) "
+                  "(stable for any dt), or the lagged percolation velocity (Picard)"),
         Field("closure", str, default="eliminate", choices=("eliminate", "all"),
               doc="solve n - 1 species, c_n = 1 - sum (eq. 2.16: sum c = 1 exact), or all n"),
     ),
@@ -613,6 +620,8 @@ class LayerNumerics:
     quadrature_degree: int = 2
     closure: str = "eliminate"
     grading: float = 0.8
+    preconditioner: str = "base"
+    linearisation: str = "newton"
 
     @classmethod
     def from_params(cls, n: Params) -> LayerNumerics:
@@ -621,7 +630,8 @@ class LayerNumerics:
                    picard_sweeps=n.picard_sweeps or None, picard_tol=n.picard_tol,
                    picard_max=n.picard_max, steady_tol=n.steady_tol,
                    quadrature_degree=n.quadrature_degree, closure=n.closure,
-                   grading=n.grading)
+                   grading=n.grading, preconditioner=n.preconditioner,
+                   linearisation=n.linearisation)
 
 
 @dataclass(slots=True)
@@ -632,6 +642,7 @@ class _Operators:
     solver: LinearSolver
     step: PrecomputedStep | None
     inflow: PETSc.Vec | None = None
+    newton: fem.Form | None = None
 
 
 class LayerProblem:
@@ -687,6 +698,8 @@ class LayerProblem:
             seg_old=fem.Function(self.V, name="seg_sum_old"),
             c_in=fem.Function(self.V, name="c_in"))
         self.c_bed = fem.Function(self.V, name="c_bed")
+        self._c_star = fem.Function(self.V, name="newton_state")
+        self._s01 = fem.Constant(msh, 0.0)
         deg = numerics.quadrature_degree
         self._dx, self._ds = dom.dx(degree=deg), dom.ds(degree=max(deg, 2))
         self._ds_bottom = ufl.Measure("ds", domain=msh, subdomain_data=dom.facet_tags,
@@ -843,11 +856,18 @@ class LayerProblem:
         if theta < 1.0:
             L = L - (1.0 - theta) * up * self.data.c_old * v * self._ds_bottom
         precompute = not self.propagating
+        direct = {"ksp_type": "preonly", "pc_type": "lu", "pc_factor_mat_solver_type": "mumps"}
         solver = LinearSolver(a_base, L, a_update=None if precompute else a_seg,
                               precondition_with_base=not precompute,
                               prefix=f"modheap_{phase}_{scheme}",
-                              petsc_options=None)
-        ops = _Operators(forms=(a_base, a_seg, L), solver=solver, step=None)
+                              petsc_options=direct if self.numerics.preconditioner == "lu"
+                              else None)
+        trial = [arg for arg in a_seg.arguments() if arg.number() == 1][0]
+        # the known part S01 c*^2 of the linearised flux, as the exact product of the P1 state (at
+        # the fixed point (1 - 2 c) c + c c = (1 - c) c pointwise: the Picard equation)
+        newton = fem.form(-ufl.replace(a_seg, {trial: ufl.as_ufl(1.0),
+                                               self.data.seg: self._s01 * self._c_star**2}))
+        ops = _Operators(forms=(a_base, a_seg, L), solver=solver, step=None, newton=newton)
         if precompute:
             ops.step = PrecomputedStep(a_base, a_seg, L, self.data, self.dt)
             ops.inflow = fem_petsc.assemble_vector(self._inflow_vector)
@@ -982,7 +1002,8 @@ class LayerProblem:
         solved = self.n - 1 if self.numerics.closure == "eliminate" else self.n
         if step is not None:
             if step.prepare():
-                solver.ksp.setOperators(step.lhs.A, step.lhs.P)
+                species_pc = self.numerics.preconditioner != "base"
+                solver.ksp.setOperators(step.lhs.A, step.lhs.A if species_pc else step.lhs.P)
             for i in range(solved):
                 step.rhs(self.C_old[:, i], W_old[:, i] if scheme == "cn" else None, None,
                          self._vectors[i])
@@ -1000,17 +1021,29 @@ class LayerProblem:
         last = sweeps if sweeps is not None else self.numerics.picard_max
         c = fem.Function(self.V)
         C_new = np.empty_like(C_iter)
+        newton = self.numerics.linearisation == "newton" and self.n == 2 and solved == 1
+        rhs = self._vectors[0].duplicate() if newton else None
         for it in range(1, last + 1):
             W = C_iter @ S.T
+            if newton:  # gamma S01 (1 - c) c = gamma S01 [(1 - 2 c*) c + c*^2] + O(c - c*)^2
+                c_star = C_iter[:, 0]
+                W[:, 0] = S[0, 1] * (1.0 - 2.0 * c_star)
+                self._c_star.x.array[:] = c_star
+                self._s01.value = S[0, 1]
+                with rhs.localForm() as local:
+                    local.set(0.0)
+                fem_petsc.assemble_vector(rhs, ops.newton)
+                rhs.ghostUpdate(addv=PETSc.InsertMode.ADD, mode=PETSc.ScatterMode.REVERSE)
+                rhs.axpy(1.0, self._vectors[0])
             for i in range(solved):
                 c.x.array[:] = C_iter[:, i]
+                b_i = rhs if newton else self._vectors[i]
                 if step is not None:
                     step.lhs.set_species(W[:, i])
-                    self.linear_iterations += solver.solve(c, rhs=self._vectors[i],
-                                                           reassemble_matrix=False)
+                    self.linear_iterations += solver.solve(c, rhs=b_i, reassemble_matrix=False)
                 else:
                     self.data.seg.x.array[:] = W[:, i]
-                    self.linear_iterations += solver.solve(c, rhs=self._vectors[i])
+                    self.linear_iterations += solver.solve(c, rhs=b_i)
                 C_new[:, i] = c.x.array
                 W[:, i + 1:] += np.outer(C_new[:, i] - C_iter[:, i], S[i + 1:, i])
             if solved < self.n:
@@ -1028,6 +1061,8 @@ class LayerProblem:
             if sweeps is None:
                 raise FemsegError("numerics.picard_max", f"Picard did not converge (change "
                                   f"{change:.3e})", "a smaller dt or more iterations")
+        if rhs is not None:
+            rhs.destroy()
         self.C = C_iter
         self.iterations.append(it)
         return it
@@ -1552,13 +1587,17 @@ def _report(p: Params, model: ModulatedModel, setup: _Setup, out: OutputDir,
                               "solver": stats, "ledger_steps": ledger.steps}
     skip = an.skip_cycles * (spacing_expected or 0.0)
     if setup.period is not None:
-        spacing = layer_spacing(ledger, stations=an.stations, skip=skip)
+        if problem.t / setup.period - an.skip_cycles >= 3.0 - 1e-9:
+            spacing = layer_spacing(ledger, stations=an.stations, skip=skip)
+            spacing.update(expected=spacing_expected,
+                           difference=None if spacing["mean"] is None or spacing_expected is None
+                           else spacing["mean"] - spacing_expected)
+        else:
+            spacing = {"mean": None, "difference": None, "expected": spacing_expected,
+                       "note": "not measured: fewer than 3 cycles after the skipped ones"}
+        result["layer_spacing"] = spacing
         pen = interpenetration(ledger, period=setup.period, threshold=an.threshold)
         dx = pen["delta_x"][an.skip_cycles:]
-        spacing.update(expected=spacing_expected,
-                       difference=None if spacing["mean"] is None or spacing_expected is None
-                       else spacing["mean"] - spacing_expected)
-        result["layer_spacing"] = spacing
         result["interpenetration"] = {
             "delta_x_tilde": pen["delta_x"].tolist(), "x_min": pen["x_min"].tolist(),
             "x_max": pen["x_max"].tolist(),
@@ -1567,8 +1606,9 @@ def _report(p: Params, model: ModulatedModel, setup: _Setup, out: OutputDir,
             "definition": "range over a cycle of the position where the small fraction of the "
                           f"material deposited in a step first falls below {an.threshold:g}"}
         if comm.rank == 0 and p.outputs.profiles:
+            ok = np.isfinite(pen["x_b"])
             out.write_csv("interpenetration.csv", ["t", "x_b"],
-                          np.column_stack([pen["t"], pen["x_b"]]))
+                          np.column_stack([pen["t"][ok], pen["x_b"][ok]]))
     H, x, image = stratified_heap(ledger, rows=an.image_rows)
     if comm.rank == 0:
         if p.outputs.profiles:

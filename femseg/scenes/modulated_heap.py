@@ -982,8 +982,17 @@ class LayerProblem:
         return self.delta if self.propagating else 2.0 * self.model.phases[phase].rise
 
     def solve(self, *, scheme: str | None = None, guess: np.ndarray | None = None) -> int:
-        """The prepared step from ``C_old`` (species-system interface); result in ``C``."""
+        """The prepared step from ``C_old`` (species-system interface); result in ``C``.
+
+        The driver's guess extrapolates the last step; after a step-size jump (a step shortened
+        to land on an output time) it is far off, and a fixed number of sweeps would not recover:
+        then the step starts from ``C_old``.
+        """
         info = self._step_info
+        h_prev = self.ledger.rows[-1]["dt"] if self.ledger is not None and self.ledger.rows \
+            else None
+        if h_prev is not None and not 0.5 <= info["dt"] / h_prev <= 2.0:
+            guess = None
         return self._solve(info["phase"], info["scheme"], guess)
 
     def _load_bed(self, i: int) -> None:
@@ -1350,9 +1359,16 @@ def _setup_switching(p: Params, model: ModulatedModel, comm: MPI.Comm) -> _Setup
     problem = LayerProblem(model, LayerNumerics.from_params(p.numerics), comm=comm)
     period = float(problem._cycle[-1])
     cycles = p.run.cycles
+    switches = problem.switch_times(cycles)[:-1]
+    snapshots = []
+    for s_ in p.run.snapshots:
+        if s_ > cycles:
+            continue
+        t = period * s_
+        near = [w for w in switches + [0.0, period * cycles] if abs(w - t) < 0.5 * p.numerics.dt]
+        snapshots.append(near[0] if near else t)  # on a switch, not a tiny step after it
     return _Setup(problem=problem, t_end=period * cycles, period=period,
-                  switches=problem.switch_times(cycles)[:-1],
-                  snapshots=[period * s for s in p.run.snapshots if s <= cycles],
+                  switches=switches, snapshots=snapshots,
                   steady_phase=len(model.phases) - 1, info={"period_tilde": period})
 
 

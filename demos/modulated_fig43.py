@@ -27,8 +27,8 @@ Run (serial or ``mpirun -n 2``)::
     python demos/modulated_fig43.py [--out runs/modulated_fig43] [--cycles 4]
 
 Writes one scene run per case (``<out>/<reading>_tau<tau>/``), ``<out>/fig43.png`` (the
-stratified heaps, one row per reading) and ``<out>/fig43.json`` (the evidence table). With ``CI`` set, one cycle on a
-coarse mesh.
+stratified heaps, one row per reading) and ``<out>/fig43.json`` (the evidence table). With
+``CI`` set, one cycle on a coarse mesh.
 
 Resolution: these groups are stiff (Lambda gamma~ Pe up to ~1200, boundary layers of ~1e-3
 delta); the default 64 x 96 graded mesh leaves undershoots of a few percent in the layer, so the

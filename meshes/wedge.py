@@ -5,7 +5,8 @@ wall, the free surface at z = h0: the flowing layer h0 - delta <= z <= h0 over a
 h0 - delta - b <= z <= h0 - delta. Both are transfinite gmsh surfaces sharing the layer-bottom
 line, so the mesh conforms to the layer-bed interface: ``nx`` columns of cells of width W/nx,
 ``n_layer`` rows across the layer (optionally clustered towards its surface and bottom) and
-``n_bed`` across the band, every quadrilateral split into two triangles (alternating diagonals). Built on rank 0 (:func:`femseg.domain.gmsh_domain`).
+``n_bed`` across the band, every quadrilateral split into two triangles (alternating
+diagonals). Built on rank 0 (:func:`femseg.domain.gmsh_domain`).
 
 Named parts (:class:`~femseg.domain.Domain`): regions ``layer``, ``bed``; boundaries ``surface``,
 ``inlet_layer`` and ``inlet_bed`` (x = 0), ``end_layer`` and ``end_bed`` (x = W), ``bottom``;

@@ -21,7 +21,7 @@ def _single_step(q1=Q1, q2=Q2, *, n=100, t_step=1.0):
 
 
 def test_eq_4_8_solves_the_diffusion_equation_on_the_growing_interval():
-    """q~ of eq. 4.8 satisfies dq/dt = A d2q/dx2, q~(0) = q2 - q1, q~(x_f) = 0 (finite differences)."""
+    """q~ of eq. 4.8 solves dq/dt = A d2q/dx2, q~(0) = q2 - q1, q~(x_f) = 0 (finite differences)."""
     front = mod.WedgeFront(q1=Q1, q2=Q2, W=W, C=C)
     t, x = 2.0, np.linspace(20.0, 400.0, 7)
     h, k = 1e-2, 1e-5

@@ -56,6 +56,33 @@ mm^2/s, s (SPEC sec. 8); internally dimensionless as above.
 The seed's printed groups of fig. 4.2 (Pe_f = 28, Lambda_f = 0.65, tau_f = 2; Pe_s = 5.9,
 Lambda_s = 3.71, tau_s = 1.6) are not all reproducible from B = 0.26 and one L:
 :func:`check_printed_groups` solves them for L, delta_j and D_j (summary ``groups_check``).
+
+**Layer numerics** (switching and propagating models): P1 on a structured mesh graded towards
+the surface and the layer bottom (``numerics.grading``), SUPG along the bulk velocity with the
+step-independent tau, normal diffusion only; Crank-Nicolson with ``startup_steps`` backward-Euler
+steps at the start and after every feed change (the groups jump: CN rings on that transient);
+two species are solved as one (``closure = "eliminate"``, c_2 = 1 - c_1, eq. 2.16: sum c = 1
+exactly) with a Newton step on the segregation flux gamma S_12 (1 - c) c
+(``linearisation = "newton"``: the same fixed point as the lagged-velocity Picard iteration,
+5-6 iterations to 1e-12 instead of 17-26); two sweeps per step from the extrapolated state. The
+switching model's operators are precomputed per phase and scheme (the T-maps of
+:mod:`femseg.segregation_operator`; the inflow enters as a fixed vector times the feed
+fraction), the propagating model assembles once per step (split operator).
+
+**Wedge** (``run.model = "wedge"``, :func:`build_wedge_problem`): lab-frame coordinates along and
+normal to the mean slope, mm and s. :mod:`femseg.meshes.wedge` (layer rows graded, a uniform bed
+band below), nodes moved vertically with the lumped rise rate of the flux model, the layer rigid
+under the surface; :class:`femseg.kinematics.modulated.WedgeKinematics` (P2 stream function, the
+surface an exact discrete streamline relative to the mesh); conservative ALE
+(:class:`femseg.problem.MovingProblem`), Crank-Nicolson on the midpoint configuration, SUPG
+with the *transient* tau (with the steady tau, h/(2|a|) >> dt where the relative velocity is
+slow, at and below the layer bottom, and CN blew up within ten steps); segregation and normal
+diffusion in the layer only. Start: the steady q1 heap from the heap scene's x~-march (layer),
+its deposit (bed). The feed is booked in the volume ledger with its composition c_in. Known
+limitation: the bed is static while its nodes move with the interface, so the deposit drifts
+through the band's rows relative to the mesh (pure advection, no diffusion); CN carries a sharp
+deposit with dispersive over/undershoots (measured at fig. 4.6 resolution: -0.10 in the bed,
+-0.006 in the layer; fig. 4.7 stays within 1e-3).
 """
 
 from __future__ import annotations
@@ -1638,7 +1665,8 @@ def _report(p: Params, model: ModulatedModel, setup: _Setup, out: OutputDir,
         if p.outputs.figures:
             pen_text = ""
             if "interpenetration" in result and result["interpenetration"]["mean_delta_x_tilde"]:
-                pen_text = f", mean Delta x~ = {result['interpenetration']['mean_delta_x_tilde']:.3f}"
+                mean_dx = result["interpenetration"]["mean_delta_x_tilde"]
+                pen_text = f", mean Delta x~ = {mean_dx:.3f}"
             _heap_figure(out, H, x, image, L=model.L, unit=unit, name="heap.png",
                          title=f"stratified heap ({p.run.model} model){pen_text}")
     comm.barrier()

@@ -1,5 +1,6 @@
 """Shared pytest fixtures and the ``skip_in_parallel`` marker (run on 1 and 2 MPI ranks)."""
 
+import femseg  # noqa: F401  (first: pins BLAS/OpenMP to one thread before NumPy loads)
 import dolfinx_solver  # noqa: F401  (must precede dolfinx / petsc4py)
 
 import gc
@@ -28,8 +29,10 @@ def _collect_and_sync():
     """Free DOLFINx/PETSc objects and synchronise ranks after every test.
 
     petsc4py defers the destruction of parallel objects found by the garbage collector;
-    ``garbage_cleanup`` destroys them collectively, so a long parallel session does not run out of
-    MPI communicators (each leaked object holds some).
+    ``garbage_cleanup(COMM_WORLD)`` destroys those created on the world communicator. Objects
+    created on a mesh's own communicator are reached only by ``garbage_cleanup(mesh.comm)``
+    (:func:`femseg.communicators.petsc_garbage_cleanup`): tests destroy such PETSc objects
+    explicitly (``.copy()``, ``fem.petsc.assemble_*`` results), as femseg's solvers do.
     """
     yield
     gc.collect()

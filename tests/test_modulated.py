@@ -11,7 +11,7 @@ import pytest
 from mpi4py import MPI
 
 from femseg.config import validate
-from femseg.errors import FemsegError
+from femseg.errors import FemsegError, RunFailed
 from femseg.mixture import Mixture
 from femseg.output import OutputDir
 from femseg.scenes import heap
@@ -242,7 +242,7 @@ def test_scene_run_and_resume_match(mpi_tmp_path, monkeypatch):
 
     monkeypatch.setattr(mh.LayerProblem, "accept", accept_then_die)
     killed = OutputDir.create(mpi_tmp_path / "killed", comm=comm)
-    with pytest.raises(Kill):
+    with pytest.raises(RunFailed, match="Kill"):  # SceneRun ends the run "failed"
         mh.run(validate(raw, mh.SCHEMA), killed, comm=comm, quiet=True)
     monkeypatch.undo()
     resumed = mh.run(validate(raw, mh.SCHEMA), OutputDir(killed.path, comm), comm=comm,

@@ -14,6 +14,7 @@ from mpi4py import MPI
 
 from femseg.ale import AleGeometry
 from femseg.config import validate
+from femseg.errors import RunFailed
 from femseg.kinematics.modulated import ConstantFeed, PropagatingFlux, WedgeKinematics
 from femseg.meshes.wedge import WedgeGeometry, build_wedge_mesh
 from femseg.output import OutputDir
@@ -178,7 +179,7 @@ def test_wedge_scene_resume_matches_uninterrupted(mpi_tmp_path, monkeypatch):
 
     monkeypatch.setattr(timestepping.TimeStepper, "_checkpoint", checkpoint_then_die)
     killed = OutputDir.create(mpi_tmp_path / "killed", comm=comm)
-    with pytest.raises(Kill):
+    with pytest.raises(RunFailed, match="Kill"):  # SceneRun ends the run "failed"
         mh.run(p, killed, comm=comm, quiet=True)
     monkeypatch.undo()
     resumed = mh.run(p, OutputDir(killed.path, comm), comm=comm, quiet=True, resume=True)

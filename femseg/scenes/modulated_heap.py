@@ -89,8 +89,6 @@ from __future__ import annotations
 
 import dolfinx_solver  # noqa: F401  (must precede dolfinx)
 
-import hashlib
-import json
 import math
 import time
 from collections.abc import Mapping, Sequence
@@ -106,7 +104,9 @@ from mpi4py import MPI
 from petsc4py import PETSc
 
 from femseg import groups
-from femseg.config import OUTPUTS, Field, Params, Section, register_schema, to_jsonable, validate
+from femseg.config import (
+    OUTPUTS, Field, Params, Section, key_path, register_schema, validate,
+)
 from femseg.domain import Domain, rectangle_domain
 from femseg.errors import FemsegError
 from femseg.forms.transport import SpeciesData, TransportTerms, species_step_form
@@ -117,13 +117,13 @@ from femseg.kinematics.modulated import (
     TraceFeed, layer_profile,
 )
 from femseg.linear import LinearSolver, destroy_petsc_objects
-from femseg.output import OutputDir, Summary, atomic_write_bytes, new_figure
+from femseg.output import OutputDir, atomic_write_bytes, new_figure
 from femseg.problem import assembly_time
-from femseg.progress import Progress
+from femseg.scenes.base import SceneRun
 from femseg.scenes.mixture_input import build_mixture, mixture_section
 from femseg.segregation import SizeSegregation
 from femseg.segregation_operator import PrecomputedStep
-from femseg.timestepping import CheckpointPolicy, StepControl, TimeStepper
+from femseg.timestepping import StepControl, TimeStepper
 
 __all__ = [
     "SCHEMA",
@@ -430,7 +430,7 @@ def build_model(config: Mapping[str, Any]) -> ModulatedModel:
         raise FemsegError("mixture.property", "the modulated heap is a size mixture (ch. 4)",
                           "size")
     if m.distribution == "discrete" and m["values"] is None:
-        m = Params({**m, "values": (0.25, 1.0)}, m.path)
+        m = Params({**m, "values": (0.25, 1.0)}, key_path(m))
     mix = build_mixture(m)
     if mix.n < 2:
         raise FemsegError("mixture.values", "one species does not segregate", ">= 2 species")
@@ -1350,11 +1350,6 @@ def layer_spacing(ledger: DepositLedger, *, stations: Sequence[float], skip: flo
 
 
 # -- the scene ------------------------------------------------------------------------------------
-def _config_hash(p: Params) -> str:
-    relevant = {k: v for k, v in to_jsonable(p).items() if k not in ("outputs", "analysis")}
-    return hashlib.sha256(json.dumps(relevant, sort_keys=True).encode()).hexdigest()[:16]
-
-
 def _front_parameters(p: Params, W: float) -> tuple[float, float]:
     """(A, C) of eqs. 4.6-4.7: given, or C = W^2/t_reach and A = C/2 (linearised)."""
     fr = p.front
@@ -1508,42 +1503,44 @@ def run(config: Mapping[str, Any], out: OutputDir, *, comm: MPI.Comm, quiet: boo
     """
     p = config if isinstance(config, Params) else validate(config, SCHEMA)
     start = time.perf_counter()
-    model = build_model(p)
-    summary = Summary(out)
-    summary.set(scene="modulated_heap", model=p.run.model, inputs=to_jsonable(p),
-                groups=model.groups, groups_check=check_printed_groups(model),
-                species={"sizes_mm": model.sizes, "fractions": model.fractions}, resumed=False)
-    summary.flush()
-    try:
+    with SceneRun("modulated_heap", p, out, comm=comm, quiet=quiet, resume=resume,
+                  hash_exclude=("outputs", "analysis")) as run_:
+        if run_.finished:
+            return run_.data
+        model = build_model(p)  # set-up: an error here is bad input
+        if p.heap.L is None:
+            run_.applied_default("heap.L", model.L, how="the heap width W")
         if p.run.model == "wedge":
-            result = _run_wedge(p, model, out, summary, comm=comm, quiet=quiet, resume=resume)
+            parts = build_wedge_problem(p, model, comm=comm)
         else:
-            setup = (_setup_switching if p.run.model == "switching" else _setup_propagating)(
+            parts = (_setup_switching if p.run.model == "switching" else _setup_propagating)(
                 p, model, comm)
-            result = _run_layer(p, model, setup, out, summary, comm=comm, quiet=quiet,
-                                resume=resume)
-        summary.data.pop("progress", None)
-        summary.set(run_time_s=time.perf_counter() - start, **result)
-        failed = [name for name, c in result["checks"].items() if not c["ok"]]
-        if failed:
-            raise FemsegError("run.checks", f"checks failed: {', '.join(failed)}",
-                              "; ".join(result["checks"][f]["hint"] for f in failed))
-        summary.complete()
-    except BaseException as err:
-        summary.fail(err)
-        raise
-    return summary.data
+        run_.start(model=p.run.model, groups=model.groups,
+                   groups_check=check_printed_groups(model),
+                   species={"sizes_mm": model.sizes, "fractions": model.fractions})
+        if p.run.model == "wedge":
+            result = _run_wedge(p, model, parts, out, run_, comm=comm, resume=resume)
+        else:
+            result = _run_layer(p, model, parts, out, run_, comm=comm, resume=resume)
+        checks = result.pop("checks")
+        tol = p.numerics.bounds_tol
+        run_.check_bounds(*checks.pop("bounds")["value"], allowed=(-tol, 1.0 + tol),
+                          hint="more cells across the layer or a smaller dt (numerics / wedge)")
+        run_.check_sum(checks.pop("sum")["value"], tol=1e-6, hint="numerics.closure = eliminate")
+        for name, c in checks.items():
+            run_.check(name, value=c["value"], limit=c["limit"], ok=c["ok"], hint=c["hint"])
+        run_.complete(run_time_s=time.perf_counter() - start, **result)
+    return run_.data
 
 
-def _run_layer(p: Params, model: ModulatedModel, setup: _Setup, out: OutputDir,
-               summary: Summary, *, comm: MPI.Comm, quiet: bool, resume: bool) -> dict[str, Any]:
+def _run_layer(p: Params, model: ModulatedModel, setup: _Setup, out: OutputDir, run_, *,
+               comm: MPI.Comm, resume: bool) -> dict[str, Any]:
     problem = setup.problem
     ckpt_dir = Path(out.file("checkpoint"))
     ledger_path = ckpt_dir / "ledger.npz"
     state: dict[str, Any] = {"mass0": None, "steady_steps": 0, "sum_drift": 0.0,
                              "c_min": 1.0, "c_max": 0.0}
-    policy = CheckpointPolicy(directory=ckpt_dir, every=p.run.checkpoint_every,
-                              config_hash=_config_hash(p))
+    policy = run_.checkpoint_policy(every=p.run.checkpoint_every)
     resuming = resume and any(ckpt_dir.glob("step_*.npz"))
     if not resuming:
         if p.run.initial == "steady":
@@ -1587,9 +1584,7 @@ def _run_layer(p: Params, model: ModulatedModel, setup: _Setup, out: OutputDir,
                               np.column_stack([_z_nodes(problem), grid]))
             if p.outputs.figures:
                 _layer_figure(out, problem, grid, label)
-        summary.set(progress={"t": t, **stepper.counters})
-        summary.flush()
-        bar.update(t=f"{t:.3g}")
+        bar.update(t=f"{t:.3g}", steps=stepper.counters["steps"])
         return False
 
     def on_step(stepper):
@@ -1600,8 +1595,7 @@ def _run_layer(p: Params, model: ModulatedModel, setup: _Setup, out: OutputDir,
     control = StepControl(scheme=problem.numerics.scheme, dt=problem.numerics.dt)
     stepper = TimeStepper(problem, control, checkpoint=policy, state_getter=get_state,
                           state_setter=set_state)
-    with Progress(len(outputs) + 1, comm=comm, enabled=False if quiet else None,
-                  label=f"modulated heap ({p.run.model})") as bar:
+    with run_.progress(len(outputs) + 1, label=f"modulated heap ({p.run.model})") as bar:
         stats = stepper.run(setup.t_end, outputs=outputs, on_output=on_output, on_step=on_step,
                             resume=resume)
     C = problem.C_old
@@ -1943,10 +1937,9 @@ def build_wedge_problem(p: Params, model: ModulatedModel, *, comm: MPI.Comm) -> 
                     times=times)
 
 
-def _run_wedge(p: Params, model: ModulatedModel, out: OutputDir, summary: Summary, *,
-               comm: MPI.Comm, quiet: bool, resume: bool) -> dict[str, Any]:
+def _run_wedge(p: Params, model: ModulatedModel, parts: WedgeRun, out: OutputDir, run_, *,
+               comm: MPI.Comm, resume: bool) -> dict[str, Any]:
     w, nm = p.wedge, p.numerics
-    parts = build_wedge_problem(p, model, comm=comm)
     problem, kin, geometry, ws, flux = (parts.problem, parts.kinematics, parts.geometry,
                                         parts.setup, parts.flux)
     times = parts.times
@@ -1978,18 +1971,14 @@ def _run_wedge(p: Params, model: ModulatedModel, out: OutputDir, summary: Summar
     def on_output(k, t, stepper):
         label = f"t{t:g}s"
         snapshots[label] = _wedge_snapshot(problem, kin, out, label, t, ws, p)
-        summary.set(progress={"t": t, **stepper.counters})
-        summary.flush()
-        bar.update(t=f"{t:g}")
+        bar.update(t=f"{t:g}", steps=stepper.counters["steps"])
         return False
 
-    policy = CheckpointPolicy(directory=ckpt, every=p.run.checkpoint_every,
-                              config_hash=_config_hash(p))
+    policy = run_.checkpoint_policy(every=p.run.checkpoint_every)
     stepper = TimeStepper(problem, StepControl(scheme=scheme, dt=w.dt), checkpoint=policy,
                           state_getter=lambda: ({}, dict(state)),
                           state_setter=lambda arrays, meta: state.update(meta))
-    with Progress(len(times), comm=comm, enabled=False if quiet else None,
-                  label="modulated heap (wedge)") as bar:
+    with run_.progress(len(times), label="modulated heap (wedge)") as bar:
         stats = stepper.run(t_end, outputs=times, on_output=on_output, on_step=on_step,
                             resume=resume)
     budget = problem.budget_error()

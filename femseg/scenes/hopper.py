@@ -78,13 +78,15 @@ from femseg.motion import Fixed, MeshMotion, Prescribed, Sliding, quality
 from femseg.output import FieldWriter, OutputDir, atomic_write_bytes, new_figure
 from femseg.problem import MovingProblem, RemeshPolicy
 from femseg.scenes.base import SceneRun
+from femseg.scenes.hopper_fill import FILL, compute_fill, fill_outputs, handover, spread
 from femseg.scenes.mixture_input import (
     build_mixture, mixture_section, scoped, segregation_matrix, segregation_section,
 )
 from femseg.species import PicardOptions, SpeciesSystem
 from femseg.timestepping import StepControl, TimeStepper
 
-__all__ = ["SCHEMA", "DischargeModel", "HopperDischarge", "build_model", "run"]
+__all__ = ["SCHEMA", "DischargeModel", "HopperDischarge", "build_model", "crossovers",
+           "discharge_samples", "run", "sweep_figure"]
 
 MM = 1e-3
 
@@ -126,6 +128,7 @@ SCHEMA = Section(
               doc="well mixed, or a state file written by a femseg run (fields/state_*.npz)"),
         Field("file", str, required=False, doc="path of the state file (state = file)"),
     ),
+    FILL,
     Section(
         "numerics",
         Field("h_layer", float, default=6.0, units="mm", lo=0.0, lo_open=True,
@@ -167,6 +170,8 @@ SCHEMA = Section(
               lo_open=True, doc="heights of the width profiles"),
         Field("fractions", list[float], default=[0.0, 0.5, 1.0], lo=0.0, hi=1.0,
               doc="V_d/V_t of the discharged PSDs (1: the last step)"),
+        Field("samples", int, default=9, lo=1, hi=10000,
+              doc="equal consecutive samples of the discharge (fig. 5.10b: nine)"),
         Field("t_end", float, required=False, units="s", lo=0.0, lo_open=True,
               doc="end time (default: as far as the geometry allows)"),
         Field("checkpoint_every", int, default=100, lo=1, doc="steps between checkpoints"),
@@ -750,7 +755,8 @@ def discharge_profile(history: list[dict[str, Any]], values: np.ndarray, initial
         a_d = (inc @ values) / inc.sum(axis=1)
     fraction = 0.5 * (cum[1:].sum(axis=1) + cum[:-1].sum(axis=1)) / V_t
     return {"t": t[1:], "fraction": fraction, "fraction_end": cum[1:].sum(axis=1) / V_t,
-            "a_d": a_d, "ratio": a_d / a_t, "a_t": np.array(a_t), "increments": inc}
+            "a_d": a_d, "ratio": a_d / a_t, "a_t": np.array(a_t), "increments": inc,
+            "V_t": np.array(V_t)}
 
 
 def discharged_psd(profile: dict[str, np.ndarray], fraction: float) -> tuple[float, np.ndarray]:
@@ -818,9 +824,53 @@ def _time_outputs(sim: HopperDischarge, out: OutputDir, p: Params, t: float, *,
     return record
 
 
+def discharge_samples(profile: dict[str, np.ndarray], values: np.ndarray, n: int
+                      ) -> dict[str, np.ndarray]:
+    """Mean value of ``n`` equal consecutive samples of the discharged material (fig. 5.10b).
+
+    The discharged volume (up to the run's end) is cut into ``n`` equal parts as the experiment
+    cut the material on the belt; within a step the composition is that step's (the cumulative
+    volumes are linear in a step). Returns the samples' mid ``V_d/V_t``, mean value and ratio to
+    ``a_t``.
+    """
+    inc = np.asarray(profile["increments"], dtype=float)
+    a_t = float(profile["a_t"])
+    if inc.size == 0:
+        return {"fraction": np.zeros(0), "mean": np.zeros(0), "ratio": np.zeros(0)}
+    cum = np.vstack([np.zeros(inc.shape[1]), np.cumsum(inc, axis=0)])
+    total = cum.sum(axis=1)
+    edges = np.linspace(0.0, total[-1], n + 1)
+    k = np.clip(np.searchsorted(total, edges, side="right") - 1, 0, inc.shape[0] - 1)
+    step = np.maximum(total[k + 1] - total[k], 1e-300)
+    at = cum[k] + ((edges - total[k]) / step)[:, None] * inc[k]
+    volume = np.diff(at, axis=0)
+    mean = (volume @ values) / volume.sum(axis=1)
+    V_t = float(profile["V_t"])
+    return {"fraction": 0.5 * (edges[1:] + edges[:-1]) / V_t, "mean": mean,
+            "ratio": mean / a_t}
+
+
+def crossovers(profile: dict[str, np.ndarray]) -> dict[str, Any]:
+    """Where a_d/a_t crosses 1 (linear between steps): every crossing, and the *crossover*,
+    the first upward crossing after the profile's minimum (small particles first, large after:
+    the experiment's V_d/V_t ~ 0.5, §5.4)."""
+    f = np.asarray(profile["fraction"], dtype=float)
+    r = np.asarray(profile["ratio"], dtype=float) - 1.0
+    ok = np.isfinite(r)
+    f, r = f[ok], r[ok]
+    found = []
+    for k in np.flatnonzero(np.sign(r[:-1]) * np.sign(r[1:]) < 0):
+        x = f[k] - r[k] * (f[k + 1] - f[k]) / (r[k + 1] - r[k])
+        found.append({"V_d_over_V_t": float(x), "upward": bool(r[k + 1] > 0.0)})
+    lowest = float(f[np.argmin(r)]) if r.size else 0.0
+    up = [c["V_d_over_V_t"] for c in found if c["upward"] and c["V_d_over_V_t"] > lowest]
+    return {"crossings": found, "minimum_at": lowest, "crossover": up[0] if up else None}
+
+
 def _discharge_outputs(sim: HopperDischarge, out: OutputDir, p: Params,
                        profile: dict[str, np.ndarray]) -> dict[str, Any]:
-    """The discharge profile (fig. 5.7) and the discharged PSDs (fig. 5.8); returns the PSDs."""
+    """The discharge profile (fig. 5.7), the discharged PSDs (fig. 5.8) and the equal samples
+    (fig. 5.10b); returns the PSDs and the samples."""
     model = sim.model
     psds = {}
     for f in p.run.fractions:
@@ -828,27 +878,33 @@ def _discharge_outputs(sim: HopperDischarge, out: OutputDir, p: Params,
         density = comp if model.class_widths is None else comp / model.class_widths
         psds[f"{f:g}"] = {"fraction": reached, "fractions": comp.tolist(),
                           "pdf": density.tolist()}
+    samples = discharge_samples(profile, model.values, p.run.samples)
     if p.outputs.profiles:
         out.write_csv("discharge.csv", ["t_s", "V_d_over_V_t", "a_d", "a_d_over_a_t"],
                       np.column_stack([profile["t"], profile["fraction"], profile["a_d"],
                                        profile["ratio"]]))
         out.write_csv("psd.csv", ["value"] + [f"pdf_{k}" for k in psds],
                       np.column_stack([model.values] + [v["pdf"] for v in psds.values()]))
+        out.write_csv("samples.csv", ["V_d_over_V_t", "mean", "mean_over_a_t"],
+                      np.column_stack([samples["fraction"], samples["mean"], samples["ratio"]]))
     if p.outputs.figures:
         fig = new_figure(figsize=(8.0, 3.4))
         if sim.comm.rank == 0:
             ax1, ax2 = fig.subplots(1, 2)
-            ax1.plot(profile["fraction"], profile["ratio"])
+            ax1.plot(profile["fraction"], profile["ratio"], label="outlet")
+            ax1.plot(samples["fraction"], samples["ratio"], "o", ms=4,
+                     label=f"{p.run.samples} equal samples")
             ax1.axhline(1.0, color="k", lw=0.5)
             ax1.set_xlabel("V_d/V_t")
             ax1.set_ylabel("a_d/a_t")
+            ax1.legend(fontsize=7)
             for v in psds.values():
                 ax2.plot(model.values, v["pdf"], label=f"V_d/V_t = {v['fraction']:.2f}")
             ax2.set_xlabel(f"size ({model.units})")
             ax2.set_ylabel("discharged pdf")
             ax2.legend(fontsize=7)
         out.save_figure("discharge.png", fig)
-    return psds
+    return {"psd": psds, "samples": samples}
 
 
 def run(config: Mapping[str, Any], out: OutputDir, *, comm: MPI.Comm, quiet: bool = False,
@@ -874,6 +930,14 @@ def run(config: Mapping[str, Any], out: OutputDir, *, comm: MPI.Comm, quiet: boo
         model = build_model(p)
         if init.state == "file" and init.file is None:
             raise FemsegError("initial.file", "required for state = file", "a path")
+        fill = None
+        if p.fill is not None:
+            if init.state == "file":
+                raise FemsegError("initial.state", "a [fill] section computes the initial state",
+                                  "mixed (the default) with [fill], or no [fill]")
+            fill = compute_fill(p, geometry=model.geometry, mixture=build_mixture(p.mixture),
+                                segregation_mm=model.segregation / MM, d_bar_mm=model.d_bar / MM,
+                                comm=comm)
         sim = HopperDischarge(
             model, h_layer=nm.h_layer * MM, h_bulk=nm.h_bulk * MM, grading=nm.grading,
             h_centre=None if nm.h_centre is None else nm.h_centre * MM,
@@ -885,8 +949,15 @@ def run(config: Mapping[str, Any], out: OutputDir, *, comm: MPI.Comm, quiet: boo
             min_area_ratio=nm.min_area_ratio, restore_volume=nm.restore_volume,
             closure=nm.closure, comm=comm)
         g = model.geometry
-        C0 = sim.mixed_state() if init.state == "mixed" else \
-            sim.state_from(state_file_function(init.file, model.n))
+        if fill is not None:
+            C0, fill.report["handover"]["p1"] = handover(sim, fill,
+                                                         restore=p.fill.restore_volume)
+            if p.fill.phi is None:
+                srun.applied_default("fill.phi", fill.filled.geometry.phi_deg, how="hopper.eta")
+        elif init.state == "mixed":
+            C0 = sim.mixed_state()
+        else:
+            C0 = sim.state_from(state_file_function(init.file, model.n))
         sim.start(C0)
         t_end = sim.t_end if rn.t_end is None else min(rn.t_end, sim.t_end)
         if rn.t_end is None:
@@ -915,6 +986,11 @@ def run(config: Mapping[str, Any], out: OutputDir, *, comm: MPI.Comm, quiet: boo
                 "a layer of constant thickness over a bulk no longer fits below the V",
                 "outputs_skipped_s": sorted({t for t in (*rn.times, *rn.layer_times)
                                              if t > t_end})})
+        if fill is not None:
+            srun.flush(force=True, fill=fill.report)
+            fill_outputs(out, fill, geometry=g, units=model.units, figures=p.outputs.figures,
+                         profiles=p.outputs.profiles)
+            _fill_checks(srun, fill)
         state: dict[str, Any] = {"history": [], "outputs": {}, "sum_drift": 0.0,
                                  "c_min": 1.0, "c_max": 0.0, "exchange": [], "descent": []}
 
@@ -954,7 +1030,7 @@ def run(config: Mapping[str, Any], out: OutputDir, *, comm: MPI.Comm, quiet: boo
         in_hopper = sim.problem.volumes()
         budget = ledger.relative_error(in_hopper)
         profile = discharge_profile(state["history"], model.values, ledger.initial)
-        psds = _discharge_outputs(sim, out, p, profile)
+        written = _discharge_outputs(sim, out, p, profile)
         remeshes = ledger.remeshes
         worst_budget = float(np.max(budget))
         srun.check_bounds(state["c_min"], state["c_max"])
@@ -975,8 +1051,13 @@ def run(config: Mapping[str, Any], out: OutputDir, *, comm: MPI.Comm, quiet: boo
             discharge={"a_t": float(profile["a_t"]), "V_d_over_V_t": profile["fraction"],
                        "a_d_over_a_t": profile["ratio"],
                        "max_deviation": float(np.nanmax(np.abs(profile["ratio"] - 1.0)))
-                       if profile["ratio"].size else 0.0},
-            psd=psds,
+                       if profile["ratio"].size else 0.0,
+                       "spread": spread(profile), **crossovers(profile)},
+            psd=written["psd"],
+            samples={"V_d_over_V_t": written["samples"]["fraction"],
+                     "mean": written["samples"]["mean"],
+                     "mean_over_a_t": written["samples"]["ratio"]},
+            fill=None if fill is None else fill.report,
             exchange_identity=state["exchange"],
             descent=state["descent"],
             concentration={"min": state["c_min"], "max": state["c_max"]},
@@ -985,3 +1066,66 @@ def run(config: Mapping[str, Any], out: OutputDir, *, comm: MPI.Comm, quiet: boo
             timing={**sim.timers, "cpu_s": time.process_time() - cpu},
         )
     return srun.data
+
+
+def _fill_checks(srun: SceneRun, fill) -> None:
+    """The fill stage's checks: fed volumes, sum c and bounds of the cells, heap budgets, the
+    V's coverage by the continued fill."""
+    r = fill.report
+    srun.check("fill_budget", value=r["budget"]["worst"], limit=1e-6,
+               hint="the filled cells do not hold the fed volumes: a bug (report it)")
+    srun.check("fill_sum_c", value=r["sum_drift"], limit=1e-9, hint="fill.n_z, fill.dx")
+    lo, hi = r["concentration"]["min"], r["concentration"]["max"]
+    srun.check("fill_bounds", value=[lo, hi], limit=[-1e-3, 1.0 + 1e-3],
+               ok=bool(-1e-3 <= lo and hi <= 1.0 + 1e-3), hint="fill.n_z, fill.dx")
+    srun.check("fill_heaps", value=r["heap_budget_worst"], limit=1e-6,
+               hint="the heap marches' budgets: fill.heap_numerics (tighter tolerances)")
+    h = r["handover"]
+    defect = abs(h["v_area"] - h["v_area_exact"]) / h["v_area_exact"]
+    srun.check("fill_handover_area", value=defect, limit=1e-9,
+               hint="the stage grid does not cover the discharge's V: a bug (report it)")
+
+
+def sweep_figure(out: OutputDir, cases: list[dict[str, Any]], summaries: list[dict[str, Any]], *,
+                 comm: MPI.Comm) -> None:
+    """A hopper sweep's discharge-profile spread (max |a_d/a_t - 1| and the standard deviation
+    of a_d/a_t over V_d/V_t) against the swept value: ``sweep.csv``, ``sweep.png`` and
+    ``sweep_profiles.png`` (every case's a_d/a_t)."""
+    keys = sorted({k for c in cases for k in c})
+    rows, labels = [], []
+    for c, s in zip(cases, summaries, strict=True):
+        d = (s or {}).get("discharge") or {}
+        sp = d.get("spread") or {}
+        rows.append([float(c[keys[0]]) if keys and isinstance(c[keys[0]], int | float)
+                     else float("nan"), sp.get("max_deviation", float("nan")),
+                     sp.get("std", float("nan")), d.get("crossover") or float("nan")])
+        labels.append(", ".join(f"{k} = {c[k]}" for k in keys))
+    table = np.array(rows, dtype=float)
+    if comm.rank == 0:
+        lines = [",".join([keys[0] if keys else "case", "max_deviation", "std", "crossover"])]
+        lines += [",".join(f"{v:.10g}" for v in row) for row in table]
+        atomic_write_bytes(out.file("sweep.csv"), ("\n".join(lines) + "\n").encode())
+    comm.barrier()
+    fig = new_figure(figsize=(5.0, 3.4))
+    if comm.rank == 0:
+        ax = fig.add_subplot()
+        x = table[:, 0] if np.all(np.isfinite(table[:, 0])) else np.arange(len(rows))
+        ax.plot(x, table[:, 1], "o-", label="max |a_d/a_t - 1|")
+        ax.plot(x, table[:, 2], "s-", label="std of a_d/a_t over V_d/V_t")
+        ax.set_xlabel(keys[0] if keys else "case")
+        ax.set_ylabel("discharge spread")
+        ax.set_ylim(bottom=0.0)
+        ax.legend(fontsize=7)
+    out.save_figure("sweep.png", fig)
+    fig = new_figure(figsize=(5.0, 3.4))
+    if comm.rank == 0:
+        ax = fig.add_subplot()
+        for label, s in zip(labels, summaries, strict=True):
+            d = (s or {}).get("discharge") or {}
+            if d.get("V_d_over_V_t"):
+                ax.plot(d["V_d_over_V_t"], d["a_d_over_a_t"], lw=0.9, label=label)
+        ax.axhline(1.0, color="k", lw=0.5)
+        ax.set_xlabel("V_d/V_t")
+        ax.set_ylabel("a_d/a_t")
+        ax.legend(fontsize=6)
+    out.save_figure("sweep_profiles.png", fig)

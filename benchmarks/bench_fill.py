@@ -45,7 +45,7 @@ HERE = Path(__file__).parent
 FRACTIONS = np.linspace(0.02, 0.97, 96)
 QUICK = ("8:20:0.02:8:0.2", ["12:40:0.05:2:0.2", "10:25:0.04:4:0.2"])
 DEFAULT = ("4:10:0.01:16:0.03", ["12:30:0.04:4:0.1", "10:25:0.04:4:0.06", "8:20:0.02:8:0.06",
-                                 "6:15:0.02:8:0.03"])
+                                 "6:15:0.02:8:0.1", "6:15:0.02:4:0.03", "6:15:0.02:8:0.03"])
 
 
 def scene(setting: str) -> dict:
@@ -119,11 +119,11 @@ def main() -> None:
                      "samples_error": samples})
     if comm.rank == 0:
         lines = [
-            f"ranks {comm.size}; load average (1 min) {rows[0]['cost']['load_before'][0]:.1f} "
-            f"before the first run, {rows[-1]['cost']['load_after'][0]:.1f} after the last",
+            (f"ranks {comm.size}; load average (1 min) {rows[0]['cost']['load_before'][0]:.1f} "
+             f"before the first run, {rows[-1]['cost']['load_after'][0]:.1f} after the last"),
             "",
-            "| h_layer:h_bulk:dt:heights:d_alpha | species | cells | steps | wall s | CPU s "
-            "(rank 0) | fill s | max err a_d/a_t (rel) | 9-sample err | crossover |",
+            ("| h_layer:h_bulk:dt:heights:d_alpha | species | cells | steps | wall s | CPU s "
+             "(rank 0) | fill s | max err a_d/a_t (rel) | 9-sample err | crossover |"),
             "|---|---|---|---|---|---|---|---|---|---|"]
         for row in rows:
             c = row["cost"]

@@ -74,6 +74,7 @@ from __future__ import annotations
 
 import dolfinx_solver  # noqa: F401  (must precede dolfinx)
 
+import itertools
 import math
 import time
 from collections.abc import Callable, Sequence
@@ -657,7 +658,7 @@ def _band_edges(knots: Sequence[float], dz: float) -> np.ndarray:
     """Band edges: every knot, intervals between knots cut into bands of at most ``dz``."""
     knots = np.unique(np.asarray(knots, dtype=float))
     edges = [knots[:1]]
-    for lo, hi in zip(knots[:-1], knots[1:], strict=True):
+    for lo, hi in itertools.pairwise(knots):
         m = max(1, math.ceil((hi - lo) / dz - 1e-9))
         edges.append(np.linspace(lo, hi, m + 1)[1:])
     return np.concatenate(edges)

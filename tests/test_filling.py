@@ -94,7 +94,7 @@ def test_points_take_their_stage_composition():
     geo = FillGeometry(hopper=SEED, W_f=0.04, phi_deg=25.0)
     feed = FillFeed.modulated(q=1.6e-3, ratio=5.0, period=40.0, duty=0.5)
     deposit = Wavy([0.4, 0.6], feed)
-    g, fill = _fill(geo, feed, deposit)
+    _, fill = _fill(geo, feed, deposit)
     fed = np.array([0.4, 0.6]) * 0.5 * float(feed.volume(fill.t_end))
     assert np.max(np.abs(fill.volumes() / fed - 1.0)) < 1e-12
     heap = ~fill.feed_zone & fill.filled
@@ -168,8 +168,8 @@ def test_the_deposit_model_is_a_protocol():
     """QuasiSteadyDeposit maps a time to its phase's heap; a FilledHopper works with any
     object with ``x``, ``profiles`` and ``breaks``."""
     feed = FillFeed.modulated(q=1.6e-3, ratio=4.0, period=10.0, duty=0.5)
-    heaps = _heaps(1, phases=[HeapPhase(name=n, q=r * 1e6, delta=d)
-                              for n, r, d in zip(feed.names, feed.rates, (16.0, 10.0))])
+    layers = zip(feed.names, feed.rates, (16.0, 10.0), strict=True)
+    heaps = _heaps(1, phases=[HeapPhase(name=n, q=r * 1e6, delta=d) for n, r, d in layers])
     dep = QuasiSteadyDeposit(heaps, feed)
     P = dep.profiles(np.array([0.18, 0.18, 0.18]), np.array([1.0, 6.0, 11.0]))
     assert P.shape == (3, 51, 2)

@@ -277,7 +277,7 @@ def bulk_stream_function(model: DischargeModel, *, h: float, comm: MPI.Comm
     return BulkStreamFunction(velocity)
 
 
-# -- point evaluation on the current mesh -----------------------------------------------------------
+# -- point evaluation on the current mesh -------------------------------------------------------
 def _evaluate(f: fem.Function, points: np.ndarray) -> np.ndarray:
     """Values of a scalar Function at points ``(n, 2)`` on every rank (NaN outside the mesh)."""
     msh = f.function_space.mesh
@@ -586,7 +586,8 @@ class HopperDischarge:
 
     # -- observables ----------------------------------------------------------------------------
     def width_profile(self, height: float, n: int) -> tuple[np.ndarray, np.ndarray]:
-        """a_bar across the (half) width at ``height`` (m): ``(x, values)``, NaN above the surface."""
+        """a_bar across the (half) width at ``height`` (m): ``(x, values)``; NaN above the
+        surface."""
         g = self.geometry
         x_w = float(g.hopper.left_wall(height))
         x = np.linspace(x_w, g.half_width, n)
@@ -596,7 +597,8 @@ class HopperDischarge:
 
     def layer_map(self, n_x: int, n_z: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """a_bar on the layer in (x~, z~) (fig. 5.4): x~ from the wall to the centre line along
-        lines parallel to the surface, z~ = 1 + z'/delta from the layer bottom (0) to the surface."""
+        lines parallel to the surface, z~ = 1 + z'/delta from the layer bottom (0) to the
+        surface."""
         g = self.geometry
         z_c = self.low_point()
         eps = 1e-7
@@ -676,7 +678,7 @@ class _TimedProblem:
         self._timers["accept"] += time.perf_counter() - start
 
 
-# -- initial state from a file ------------------------------------------------------------------------
+# -- initial state from a file --------------------------------------------------------------------
 def state_file_function(path: str | Path, n: int) -> Callable[[np.ndarray], np.ndarray]:
     """Interpolant of a state file (``x_mm``, ``z_mm``, ``C``): linear inside, nearest outside."""
     from scipy.interpolate import LinearNDInterpolator, NearestNDInterpolator
@@ -761,7 +763,9 @@ def discharge_profile(history: list[dict[str, Any]], values: np.ndarray, initial
 
 def discharged_psd(profile: dict[str, np.ndarray], fraction: float) -> tuple[float, np.ndarray]:
     """Composition of the discharge at ``V_d/V_t = fraction`` (the step containing it; 1 and
-    anything beyond the run's end: the last step). Returns ``(fraction of that step, fractions)``."""
+    anything beyond the run's end: the last step).
+
+    Returns ``(fraction of that step, fractions)``."""
     ends = profile["fraction_end"]
     k = min(int(np.searchsorted(ends, fraction, side="left")), ends.size - 1)
     inc = profile["increments"][k]
@@ -1098,7 +1102,8 @@ def sweep_figure(out: OutputDir, cases: list[dict[str, Any]], summaries: list[di
         sp = d.get("spread") or {}
         rows.append([float(c[keys[0]]) if keys and isinstance(c[keys[0]], int | float)
                      else float("nan"), sp.get("max_deviation", float("nan")),
-                     sp.get("std", float("nan")), d.get("crossover") or float("nan")])
+                     sp.get("std", float("nan")),
+                     float("nan") if d.get("crossover") is None else d["crossover"]])
         labels.append(", ".join(f"{k} = {c[k]}" for k in keys))
     table = np.array(rows, dtype=float)
     if comm.rank == 0:
@@ -1122,7 +1127,7 @@ def sweep_figure(out: OutputDir, cases: list[dict[str, Any]], summaries: list[di
         ax = fig.add_subplot()
         for label, s in zip(labels, summaries, strict=True):
             d = (s or {}).get("discharge") or {}
-            if d.get("V_d_over_V_t"):
+            if np.size(d.get("V_d_over_V_t", [])):
                 ax.plot(d["V_d_over_V_t"], d["a_d_over_a_t"], lw=0.9, label=label)
         ax.axhline(1.0, color="k", lw=0.5)
         ax.set_xlabel("V_d/V_t")

@@ -101,18 +101,20 @@ FILL = Section(
 """The ``[fill]`` schema section of the hopper scene."""
 
 APPROXIMATIONS = (
-    "fill surface: flat over the feed zone, straight at the repose angle phi to the wall; it "
-    "rises uniformly (translates vertically), dz_f/dt = (q/2)/l",
+    ("fill surface: flat over the feed zone, straight at the repose angle phi to the wall; it "
+     "rises uniformly (translates vertically), dz_f/dt = (q/2)/l"),
     "feed zone: the mixed feed is deposited below it (the centre-line column of fig. 5.1c)",
-    "quasi-steady heap at each fill height: the steady bounded heap of ch. 3 (eq. 3.9, E.3) of "
-    "length (local half-width - W_f/2)/cos(phi), converging section included (the inclined "
-    "wall as its end wall), fed by the half feed less the feed zone's share",
-    "deposit profile sampled at `heights` heap lengths and linear in the length between them "
-    "(the groups depend on the length only: one profile for the whole vertical section)",
-    "hand-over: the discharge starts from the V of the fill's volume; where the V lies above "
-    "the final fill surface (near the walls) the quasi-steady filling is continued, the fill "
-    "above the V (the peak at the feed zone) is left out",
+    ("quasi-steady heap at each fill height: the steady bounded heap of ch. 3 (eq. 3.9, E.3) of "
+     "length (local half-width - W_f/2)/cos(phi), converging section included (the inclined "
+     "wall as its end wall), fed by the half feed less the feed zone's share"),
+    ("deposit profile sampled at `heights` heap lengths and linear in the length between them "
+     "(the groups depend on the length only: one profile for the whole vertical section)"),
+    ("hand-over: the discharge starts from the V of the fill's volume; where the V lies above "
+     "the final fill surface (near the walls) the quasi-steady filling is continued, the fill "
+     "above the V (the peak at the feed zone) is left out"),
 )
+MODULATED = ("modulated feed: each phase deposits its own steady heap (the switching model for "
+             "phases long against the layer's residence time, tau_j >> 1)")
 
 
 @dataclass(slots=True, kw_only=True)
@@ -204,10 +206,7 @@ def compute_fill(p: Params, *, geometry, mixture: Mixture, segregation_mm: np.nd
     C = filled.C[filled.filled]
     mean = filled.mean(values)
     report = {
-        "approximations": list(APPROXIMATIONS) + (
-            [] if feed.steady else ["modulated feed: each phase deposits its own steady heap "
-                                    "(the switching model for phases long against the layer's "
-                                    "residence time, tau_j >> 1)"]),
+        "approximations": list(APPROXIMATIONS) + ([] if feed.steady else [MODULATED]),
         "x_f_mm": fg.x_f / MM, "phi_deg": fg.phi_deg, "z_end_mm": filled.z_end / MM,
         "t_fill_s": filled.t_end, "z_top_mm": z_top / MM,
         "breakpoints_mm": [b / MM for b in fg.breakpoints()],
@@ -216,7 +215,7 @@ def compute_fill(p: Params, *, geometry, mixture: Mixture, segregation_mm: np.nd
         "feed": {"steady": feed.steady, "mean_rate_mm2_s": feed.mean_rate * 1e6,
                  "phases": [{"name": n, "q_mm2_s": r * 1e6,
                              "t_s": None if feed.steady else feed.durations[j]}
-                            for j, (n, r) in enumerate(zip(feed.names, feed.rates))],
+                            for j, (n, r) in enumerate(zip(feed.names, feed.rates, strict=True))],
                  "cycles": None if feed.steady else filled.t_end / feed.period},
         "heaps": _heap_report(heaps, feed),
         "budget": {"fed": fed, "filled": volumes, "relative_error": budget,
@@ -244,7 +243,7 @@ def compute_fill(p: Params, *, geometry, mixture: Mixture, segregation_mm: np.nd
 
 def _heap_report(heaps: HeapDeposits, feed: FillFeed) -> list[dict[str, Any]]:
     rows = []
-    durations = dict(zip(feed.names, feed.durations or (None,) * len(feed.names)))
+    durations = dict(zip(feed.names, feed.durations or (None,) * len(feed.names), strict=True))
     for s in heaps.samples:
         row = dict(s)
         t = durations.get(s["phase"])

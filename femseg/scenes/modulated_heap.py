@@ -116,8 +116,9 @@ from femseg.kinematics.modulated import (
     ConstantFeed, CyclicFeed, FeedSchedule, PropagatingFlux, RampFeed, SinusoidalFeed,
     TraceFeed, layer_profile,
 )
-from femseg.linear import LinearSolver, destroy_petsc_objects
+from femseg.linear import LinearSolver
 from femseg.output import OutputDir, atomic_write_bytes, new_figure
+from femseg.release import release_when_dropped
 from femseg.problem import assembly_time
 from femseg.scenes.base import SceneRun
 from femseg.scenes.mixture_input import build_mixture, mixture_section
@@ -749,7 +750,7 @@ class LayerProblem:
         self._ops: dict[tuple[int, str], _Operators] = {}
         self._vectors: list[PETSc.Vec] = []
         self._petsc: list = []
-        self._finalizer = _finalize_petsc(self, self._petsc)
+        release_when_dropped(self, msh.comm, self._petsc)
 
         n_loc = self.n_local
         self.C = np.zeros((n_loc, self.n))
@@ -1192,11 +1193,6 @@ class LayerProblem:
         return (self.comm.allreduce(float(C.min()), op=MPI.MIN),
                 self.comm.allreduce(float(C.max()), op=MPI.MAX))
 
-
-def _finalize_petsc(owner: object, objects: list):
-    import weakref
-
-    return weakref.finalize(owner, destroy_petsc_objects, objects)
 
 
 # -- analysis of the deposit ----------------------------------------------------------------------

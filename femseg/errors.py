@@ -32,11 +32,16 @@ class FemsegError(ValueError):
 
     def __init__(self, field: str, message: str, allowed: str | None = None) -> None:
         self.field = field
+        self.message = message
         self.allowed = allowed
         text = f"{field}: {message}"
         if allowed:
             text += f" (allowed: {allowed})"
         super().__init__(text)
+
+    def __reduce__(self):
+        """Picklable (sent between ranks, e.g. by ``comm.allgather``) with its fields."""
+        return type(self), (self.field, self.message, self.allowed)
 
 
 class RunFailed(RuntimeError):

@@ -489,11 +489,18 @@ class HeapDeposits:
         self._march, self._model_class = heap.march_heap, heap.HeapModel
         feed = np.tile(mixture.fractions, (self.x.size, 1))
         jobs = [(j, i) for j in range(len(self.phases)) for i in range(1, heights + 1)]
-        mine = {}
+        mine: dict[tuple[int, int], Any] = {}
         for n, (j, i) in enumerate(jobs):
             if n % comm.size == comm.rank:
-                mine[(j, i)] = self._solve(self.phases[j], float(self.lengths[i]))
+                try:
+                    mine[(j, i)] = self._solve(self.phases[j], float(self.lengths[i]))
+                except FemsegError as err:  # raised on every rank below, not on this one alone
+                    mine[(j, i)] = err
+                    break
         results = {key: value for part in comm.allgather(mine) for key, value in part.items()}
+        failed = [results[key] for key in sorted(results) if isinstance(results[key], Exception)]
+        if failed:
+            raise failed[0]
         self.profiles = np.zeros((len(self.phases), heights + 1) + feed.shape)
         self.profiles[:, 0] = feed
         self.samples: list[dict[str, Any]] = []

@@ -371,11 +371,12 @@ class SpeciesSystem:
         return self.comm.allreduce(local, op=MPI.MAX)
 
     def bounds(self, C: np.ndarray | None = None) -> tuple[float, float]:
-        """Global (min, max) concentration over all species."""
+        """Global (min, max) concentration over all species; ``(-inf, inf)`` if one is NaN."""
         C = self.C if C is None else C
         own = C[: self.n_owned]
-        lo = self.comm.allreduce(own.min(initial=np.inf), op=MPI.MIN)
-        hi = self.comm.allreduce(own.max(initial=-np.inf), op=MPI.MAX)
+        finite = bool(np.isfinite(own).all())
+        lo = self.comm.allreduce(own.min(initial=np.inf) if finite else -np.inf, op=MPI.MIN)
+        hi = self.comm.allreduce(own.max(initial=-np.inf) if finite else np.inf, op=MPI.MAX)
         return lo, hi
 
 

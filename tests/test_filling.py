@@ -155,6 +155,22 @@ def test_segregation_off_deposits_the_feed():
     assert np.max(np.abs(h.profiles - 0.5)) < 1e-12
 
 
+def test_a_heap_failing_on_one_rank_is_raised_on_every_rank(monkeypatch):
+    """The sampled heaps are shared out between ranks: a march that fails on one rank (here
+    rank 0's jobs) must end every rank with that error, not leave the others in allgather."""
+    comm = MPI.COMM_WORLD
+    solve = HeapDeposits._solve
+
+    def fail_on_rank_0(self, phase, L_h):
+        if comm.rank == 0:
+            raise FemsegError("fill.n_z", "too coarse for this Peclet number", ">= 154")
+        return solve(self, phase, L_h)
+
+    monkeypatch.setattr(HeapDeposits, "_solve", fail_on_rank_0)
+    with pytest.raises(FemsegError, match=r"^fill\.n_z: too coarse .*\(allowed: >= 154\)"):
+        _heaps(2, comm=comm)
+
+
 def test_bad_heap_numerics_are_named():
     with pytest.raises(FemsegError, match=r"^fill\.heap_numerics\.n_cells"):
         heap_numerics({"n_cells": 3})

@@ -212,8 +212,7 @@ def test_propagating_heap_surface_follows_the_flux(propagating):
     feed = 2360.0 * 1.2 + 400.0 * 3.0
     held = problem.masses(problem.C_old).sum() - problem.masses(np.tile(
         [0.5, 0.5], (problem.n_local, 1))).sum()
-    assert math.isclose(fed_volume + held * problem.delta * model.L, feed, rel_tol=1e-6) or \
-        abs(fed_volume - feed) < 0.05 * feed
+    assert math.isclose(fed_volume + held * problem.delta * model.L, feed, rel_tol=1e-6)
 
 
 def test_scene_run_and_resume_match(mpi_tmp_path, monkeypatch):

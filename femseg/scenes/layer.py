@@ -761,8 +761,9 @@ def march_layer(
 
     def observe(step: MarchStep) -> None:
         C = step.C
-        state["lo"] = min(state["lo"], float(C.min()))
-        state["hi"] = max(state["hi"], float(C.max()))
+        finite = bool(np.isfinite(C).all())  # a NaN must fail the bounds, not slip past min()
+        state["lo"] = min(state["lo"], float(C.min()) if finite else -np.inf)
+        state["hi"] = max(state["hi"], float(C.max()) if finite else np.inf)
         state["drift"] = max(state["drift"], float(np.abs(C.sum(axis=1) - 1.0).max()))
         state["C"] = C
         error = failure((state["lo"], state["hi"]))

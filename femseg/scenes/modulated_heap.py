@@ -1188,10 +1188,11 @@ class LayerProblem:
                                    op=MPI.MAX)
 
     def bounds(self, C: np.ndarray | None = None) -> tuple[float, float]:
-        """Global (min, max) concentration."""
+        """Global (min, max) concentration; ``(-inf, inf)`` if any value is not finite."""
         C = (self.C if C is None else C)[: self.n_owned]
-        return (self.comm.allreduce(float(C.min()), op=MPI.MIN),
-                self.comm.allreduce(float(C.max()), op=MPI.MAX))
+        finite = bool(np.isfinite(C).all())
+        return (self.comm.allreduce(float(C.min()) if finite else -np.inf, op=MPI.MIN),
+                self.comm.allreduce(float(C.max()) if finite else np.inf, op=MPI.MAX))
 
 
 

@@ -17,8 +17,8 @@ process (rank 0's times; ``mpirun -n 2`` for the 2-rank numbers).
 
 Usage::
 
-    mpirun -n 2 python benchmarks/bench_discharge.py --reference 3:7.5:0.005 \\
-        --settings 10:25:0.04 6:15:0.02 4:10:0.01 --save /tmp/discharge_bench
+    mpirun -n 2 python benchmarks/bench_discharge.py --reference 4:10:0.01 \\
+        --settings 10:25:0.04 8:20:0.03 6:15:0.02 --save /tmp/discharge_bench
 
 Each run's results are saved to ``--save/<setting>.json`` (and its outputs to ``run_<setting>``); a
 setting whose file exists is not rerun (so the reference is computed once). ``--species`` changes the class
@@ -160,9 +160,10 @@ def field_error(path: str, reference: str) -> float:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--reference", default="3:7.5:0.005")
-    parser.add_argument("--settings", nargs="+", default=["10:25:0.04", "6:15:0.02",
-                                                          "4:10:0.01"])
+    # reference 4:10:0.01: the finer 3:7.5:0.005 leaves the bounds (c_min -0.041, measured)
+    parser.add_argument("--reference", default="4:10:0.01")
+    parser.add_argument("--settings", nargs="+", default=["10:25:0.04", "8:20:0.03",
+                                                          "6:15:0.02"])
     parser.add_argument("--d-alpha", type=float, default=0.03, help="class width (0.03: 33)")
     parser.add_argument("--t-field", type=float, default=3.0, help="time of the field error")
     parser.add_argument("--save", default="/tmp/discharge_bench")

@@ -38,8 +38,8 @@ FIG42 = [{"name": "fast", "Lambda": 0.65, "Pe": 28.0, "tau": 2.0, "q": 2360.0, "
          {"name": "slow", "Lambda": 3.71, "Pe": 5.9, "tau": 1.6, "q": 200.0, "t": 20.0}]
 FIG42_RUNS = [(40, 20, 0.05), (60, 30, 0.03), (80, 40, 0.02), (120, 60, 0.0125),
               (160, 80, 0.01)]  # the last is the reference
-WEDGE_RUNS = [(46, 12, 20, 0.02), (69, 16, 30, 0.01), (138, 24, 40, 0.005),
-              (207, 36, 60, 0.0025)]  # the last is the reference
+WEDGE_RUNS = [(46, 12, 20, 0.02), (69, 16, 30, 0.01), (92, 20, 30, 0.0075),
+              (138, 24, 40, 0.005)]  # the last (the demo's resolution) is the reference
 NO_FILES = {"fields": False, "figures": False, "profiles": True}
 
 

@@ -57,7 +57,7 @@ HERE = Path(__file__).parent
 CI_OVERRIDES = {
     "mixture": {"d_alpha": 0.25},
     "fill": {"heights": 2, "n_z": 30, "dx": 0.05, "dz": "10 mm", "n_x": 40},
-    "numerics": {"h_layer": "12 mm", "h_bulk": "40 mm", "h_kinematics": "10 mm", "dt": "0.05 s"},
+    "numerics": {"h_layer": "8 mm", "h_bulk": "40 mm", "h_kinematics": "10 mm", "dt": "0.025 s"},
     "run": {"times": [0.0, 1.5], "layer_times": [1.0], "t_end": "1.5 s"},
     "outputs": {"fields": False},
 }

@@ -10,7 +10,7 @@ from mpi4py import MPI
 
 from femseg.errors import FemsegError
 from femseg.forms.transport import TransportTerms
-from femseg.marching import march
+from femseg.marching import MarchControl, march
 from femseg.species import PicardOptions, SpeciesSystem
 
 S2 = np.array([[0.0, -1.0], [1.0, 0.0]])
@@ -104,8 +104,20 @@ def test_bad_options(kwargs, field):
     assert field in info.value.field
 
 
-def test_bad_marching_stations():
-    """Non-increasing x~ stations name the ``stations`` field."""
+@pytest.mark.parametrize("stations", [[0.5, np.nan], [0.5, 1.5], [-0.1]])
+def test_bad_marching_stations(stations):
+    """x~ stations that are not finite or lie outside the marched range name ``stations``
+    (checked before the system is touched: none is needed)."""
     with pytest.raises(FemsegError) as info:
-        march(column_system(), stations=np.array([0.0, 0.0]), set_station=lambda *_: None)
+        march(None, np.zeros((3, 2)), x_range=(0.0, 1.0), control=MarchControl(),
+              stations=stations)
     assert info.value.field == "stations"
+
+
+@pytest.mark.parametrize(("control", "field"), [
+    (dict(scheme="rk45"), "numerics.scheme"), (dict(tol=0.0), "numerics.tol"),
+    (dict(scheme="cn"), "numerics.dx"), (dict(scheme="cn", dx=-0.1), "numerics.dx")])
+def test_bad_march_controls(control, field):
+    with pytest.raises(FemsegError) as info:
+        MarchControl(**control)
+    assert info.value.field == field

@@ -27,12 +27,14 @@ import itertools
 import weakref
 from typing import Any
 
+import numpy as np
 from mpi4py import MPI
 
 __all__ = ["Release", "destroy_petsc_objects", "release_pending", "release_when_dropped"]
 
 _counters: dict[tuple[int, ...], itertools.count] = {}
 _pending: dict[tuple[int, ...], dict[int, tuple[Any, ...]]] = {}
+_NONE = np.iinfo(np.int64).max  # "no key queued" in the reductions of release_pending
 
 
 def destroy_petsc_objects(*objects: Any) -> None:
@@ -97,7 +99,20 @@ def release_pending(comm: MPI.Comm, *, group: tuple[int, ...] | None = None) -> 
         return 0
     group = _group_key(comm) if group is None else group
     queued = _pending.get(group, {})
-    ready = set.intersection(*(set(keys) for keys in comm.allgather(sorted(queued))))
-    for key in sorted(ready):
+    keys = np.fromiter(queued, dtype=np.int64, count=len(queued))
+    # Buffer collectives only: a pickle-based one (allgather) attaches mpi4py's lock table to a
+    # mesh communicator, and mpi4py 4.1 leaves its global lock held when such a communicator is
+    # freed while a Python exception is being raised (every later pickle collective hangs).
+    span = np.array([keys.min(), -keys.max()] if keys.size else [_NONE, _NONE], dtype=np.int64)
+    comm.Allreduce(MPI.IN_PLACE, span, op=MPI.MIN)
+    lo, hi = int(span[0]), -int(span[1])
+    if lo > hi:
+        return 0
+    held = np.zeros(hi - lo + 1, dtype=np.int32)
+    inside = keys[(keys >= lo) & (keys <= hi)]
+    held[inside - lo] = 1
+    comm.Allreduce(MPI.IN_PLACE, held, op=MPI.MIN)
+    ready = lo + np.flatnonzero(held)
+    for key in ready.tolist():
         destroy_petsc_objects(*queued.pop(key))
-    return len(ready)
+    return int(ready.size)

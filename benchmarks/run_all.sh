@@ -32,3 +32,17 @@ $PY $T --case bidisperse --picard-sweeps 1 --settings 0.01:0.02:0.01 0.0075:0.01
 $MPI $PY benchmarks/bench_tumbler.py --smearing 0.05:0.1:0.1 0.05:0.1:0.05 0.05:0.1:0.1:euler \
     0.025:0.05:0.05 0.025:0.05:0.05:bdf2 0.0125:0.025:0.025 0.0075:0.0125:0.0075 \
     | tee benchmarks/out/tumbler_smearing.txt
+# issue 13: the x~-march against a SciPy method-of-lines solver; chute and heap on the new march
+$PY benchmarks/bench_mol.py                   | tee benchmarks/out/mol.txt
+# issues 10-12: the moving-layer scenes (2 ranks)
+$MPI $PY benchmarks/bench_modulated.py --parts fig42 --json benchmarks/out/modulated_fig42.json
+$MPI $PY benchmarks/bench_modulated.py --parts wedge --json benchmarks/out/modulated_wedge.json
+$MPI $PY benchmarks/bench_discharge.py --save benchmarks/out/discharge
+$MPI $PY benchmarks/bench_fill.py --reference 4:10:0.01:16:0.03 \
+    --settings 8:20:0.02:8:0.06 6:15:0.02:8:0.03 --save benchmarks/out/fill
+# issue 14: what the run checks cost
+$MPI $PY benchmarks/bench_checks.py --steps 100 --repeats 2 | tee benchmarks/out/checks.txt
+# issue 9: same-run speed of a base revision against this one (needs a bootstrapped worktree)
+if [ -n "${FEMSEG_BASE:-}" ]; then
+    bash benchmarks/bench_revisions.sh "$FEMSEG_BASE" 2 benchmarks/out/revisions | tee benchmarks/out/revisions.txt
+fi

@@ -1751,11 +1751,13 @@ def wedge_setup(p: Params, model: ModulatedModel) -> WedgeSetup:
                       Pe=groups.peclet_heap(w.q1, delta, D, W))
 
 
-def steady_heap_state(model: ModulatedModel, ws: WedgeSetup, *, n_z: int, comm: MPI.Comm
-                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def steady_heap_state(
+    model: ModulatedModel, ws: WedgeSetup, *, n_z: int, comm: MPI.Comm
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, tuple[np.ndarray, np.ndarray]]:
     """The steady q1 layer by the heap scene's x~-march (:func:`femseg.scenes.heap.march_heap`).
 
-    Returns ``(x~ stations, z~ nodes, c (nz + 1, m, n), deposit c_bottom (m, n))`` on every rank.
+    Returns ``(x~ stations, z~ nodes, c (nz + 1, m, n), deposit (x~ of the march's steps,
+    c_bottom there (k, n)))`` on every rank.
     """
     from femseg.kinematics.heap import BoundedHeapKinematics
     from femseg.mixture import Mixture
@@ -1770,14 +1772,14 @@ def steady_heap_state(model: ModulatedModel, ws: WedgeSetup, *, n_z: int, comm: 
                         heap.SCHEMA).numerics
     sol = heap.march_heap(hm, numerics)
     grid = comm.bcast(sol.grid_species if comm.rank == 0 else None, root=0)
-    return sol.grid_x, sol.grid_z, grid, sol.c_bottom
+    return sol.grid_x, sol.grid_z, grid, (sol.x_bottom, sol.c_bottom)
 
 
 def _wedge_initial(system, domain, ws: WedgeSetup, state, geometry) -> np.ndarray:
     """Layer: the steady field at (x/W, (z - h0)/delta); bed: the steady deposit c(x/W, -1)."""
     from scipy.interpolate import RegularGridInterpolator
 
-    xs, zs, grid, c_bottom = state
+    xs, zs, grid, (x_bottom, c_bottom) = state
     xz = system.V.tabulate_dof_coordinates()[:, :2]
     xt = np.clip(xz[:, 0] / geometry.W, 0.0, 1.0)
     zt = (xz[:, 1] - geometry.h0) / geometry.delta
@@ -1786,7 +1788,7 @@ def _wedge_initial(system, domain, ws: WedgeSetup, state, geometry) -> np.ndarra
     for i in range(system.n):
         f = RegularGridInterpolator((zs, xs), grid[:, :, i], bounds_error=False, fill_value=None)
         C[in_layer, i] = f(np.column_stack([np.clip(zt[in_layer], -1.0, 0.0), xt[in_layer]]))
-        C[~in_layer, i] = np.interp(xt[~in_layer], xs, c_bottom[:, i])
+        C[~in_layer, i] = np.interp(xt[~in_layer], x_bottom, c_bottom[:, i])
     C = np.clip(C, 0.0, None)
     return C / C.sum(axis=1, keepdims=True)
 

@@ -64,7 +64,7 @@ def main() -> None:
     ref_nz = 640 if args.quick else 1280
 
     # Warm-up: compile the 1-D and 2-D forms once.
-    march_layer(kin, n_cells=20, dx=0.5, scheme="euler", **common)
+    march_layer(kin, n_cells=20, dx=0.05, scheme="euler", **common)
     solve_layer_2d(kin, nx=4, nz=20, check_bounds=False, **common)
 
     ref, t_ref, _ = timed(lambda: march_layer(kin, n_cells=ref_nz, tol=1e-9, stations=STATIONS,

@@ -62,6 +62,11 @@ def scene(setting: str) -> dict:
     return raw
 
 
+def _plain(value):
+    """JSON for NumPy values in a summary (arrays as lists, scalars as numbers)."""
+    return value.tolist() if hasattr(value, "tolist") else str(value)
+
+
 def run_setting(setting: str, *, save: Path) -> dict:
     comm = MPI.COMM_WORLD
     name = setting.replace(":", "_").replace(".", "p")
@@ -88,7 +93,7 @@ def run_setting(setting: str, *, save: Path) -> dict:
                        "fill_heaps_cpu_s": fill["cpu_s_heaps"],
                        "load_before": load_before, "load_after": os.getloadavg()}}
     if comm.rank == 0:
-        result_file.write_text(json.dumps(result, indent=1))
+        result_file.write_text(json.dumps(result, indent=1, default=_plain))
     return comm.bcast(result, root=0)
 
 
@@ -136,7 +141,7 @@ def main() -> None:
         text = "\n".join(lines)
         print(text)
         (save / "table.md").write_text(text + "\n")
-        (save / "summary.json").write_text(json.dumps(rows, indent=1))
+        (save / "summary.json").write_text(json.dumps(rows, indent=1, default=_plain))
 
 
 if __name__ == "__main__":

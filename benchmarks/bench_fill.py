@@ -38,6 +38,7 @@ import numpy as np
 from mpi4py import MPI
 
 from femseg.config import validate
+from femseg.errors import RunFailed
 from femseg.output import OutputDir
 from femseg.scenes import hopper
 
@@ -77,12 +78,18 @@ def run_setting(setting: str, *, save: Path) -> dict:
     out = OutputDir.create(save / f"run_{name}", overwrite=True, comm=comm)
     load_before = os.getloadavg()
     start, cpu = time.perf_counter(), time.process_time()
-    summary = hopper.run(params, out, comm=comm, quiet=True)
+    try:
+        summary = hopper.run(params, out, comm=comm, quiet=True)
+    except RunFailed:  # a failed check: the run's summary (status "failed") has its results
+        summary = comm.bcast(json.loads((out.path / "summary.json").read_text())
+                             if comm.rank == 0 else None, root=0)
     wall, cpu = time.perf_counter() - start, time.process_time() - cpu
     d = summary["discharge"]
     ratio = np.interp(FRACTIONS, d["V_d_over_V_t"], d["a_d_over_a_t"])
     fill = summary["fill"]
+    bounds = summary.get("checks", {}).get("bounds", {}).get("value", [float("nan")] * 2)
     result = {"setting": setting, "ranks": comm.size, "status": summary["status"],
+              "c_min": bounds[0],
               "steps": summary["solver"]["steps"], "species": summary["species"]["n"],
               "cells_initial": summary["mesh"]["cells"], "remeshes": summary["remesh"]["count"],
               "V_d_over_V_t": summary["time"]["V_d_over_V_t"], "ratio": ratio.tolist(),
@@ -128,8 +135,9 @@ def main() -> None:
              f"before the first run, {rows[-1]['cost']['load_after'][0]:.1f} after the last"),
             "",
             ("| h_layer:h_bulk:dt:heights:d_alpha | species | cells | steps | wall s | CPU s "
-             "(rank 0) | fill s | max err a_d/a_t (rel) | 9-sample err | crossover |"),
-            "|---|---|---|---|---|---|---|---|---|---|"]
+             "(rank 0) | fill s | max err a_d/a_t (rel) | 9-sample err | crossover | status "
+             "(c_min) |"),
+            "|---|---|---|---|---|---|---|---|---|---|---|"]
         for row in rows:
             c = row["cost"]
             cross = "-" if row["crossover"] is None else f"{row['crossover']:.3f}"
@@ -137,7 +145,8 @@ def main() -> None:
                 f"| {row['setting']} | {row['species']} | {row['cells_initial']} | "
                 f"{row['steps']} | {c['wall_s']:.0f} | {c['cpu_s_rank0']:.0f} | "
                 f"{c['fill_wall_s']:.1f} | {row['profile_error']:.2e} "
-                f"({row['profile_error_rel']:.2f}) | {row['samples_error']:.2e} | {cross} |")
+                f"({row['profile_error_rel']:.2f}) | {row['samples_error']:.2e} | {cross} | "
+                f"{row['status']} ({row.get('c_min', float('nan')):.1e}) |")
         text = "\n".join(lines)
         print(text)
         (save / "table.md").write_text(text + "\n")

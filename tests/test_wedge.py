@@ -157,6 +157,27 @@ def test_wedge_budget_with_erosion_sum_and_front():
         assert abs(x_f - min(math.sqrt(run.setup.C * t), g.W)) <= dx + 1e-9
 
 
+@pytest.mark.parametrize("n_z", [60, 200])
+def test_initial_bed_is_the_march_deposit(n_z):
+    """The bed starts as the steady heap's deposit c(x~, -1) at the march's own bottom samples
+    (the demos' march_nz = 200 takes steps that are not the grid stations: a mismatch there
+    failed figs. 4.6-4.7 before they started); the layer as the steady field; sum c = 1."""
+    p = _scene()
+    model = mh.build_model(p)
+    run = mh.build_wedge_problem(p, model, comm=MPI.COMM_WORLD)
+    system, g = run.problem.system, run.geometry
+    initial = mh.steady_heap_state(model, run.setup, n_z=n_z, comm=MPI.COMM_WORLD)
+    x_bottom, c_bottom = initial[3]
+    C = mh._wedge_initial(system, run.problem.domain, run.setup, initial, g)
+    xz = system.V.tabulate_dof_coordinates()[:, :2]
+    bed = (xz[:, 1] - g.h0) / g.delta < -1.0 - 1e-6
+    want = np.interp(np.clip(xz[bed, 0] / g.W, 0.0, 1.0), x_bottom, c_bottom[:, 0])
+    assert bed.any() and np.abs(C[bed, 0] - want / (want + np.interp(
+        np.clip(xz[bed, 0] / g.W, 0.0, 1.0), x_bottom, c_bottom[:, 1]))).max() < 1e-12
+    assert np.abs(C.sum(axis=1) - 1.0).max() < 1e-12
+    assert C[bed, 0].max() - C[bed, 0].min() > 0.5  # the deposit is segregated along x
+
+
 def test_wedge_scene_resume_matches_uninterrupted(mpi_tmp_path, monkeypatch):
     comm = MPI.COMM_WORLD
     p = _scene(q2=6500.0, times=(0.0, 0.3))

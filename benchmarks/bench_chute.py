@@ -64,7 +64,7 @@ def main() -> None:
     ref_nz = 640 if args.quick else 1280
 
     # Warm-up: compile the 1-D and 2-D forms once.
-    march_layer(kin, n_cells=20, dx=0.05, scheme="euler", **common)
+    march_layer(kin, n_cells=20, dx=0.025, scheme="euler", **common)
     solve_layer_2d(kin, nx=4, nz=20, check_bounds=False, **common)
 
     ref, t_ref, _ = timed(lambda: march_layer(kin, n_cells=ref_nz, tol=1e-9, stations=STATIONS,
@@ -79,7 +79,8 @@ def main() -> None:
         for scheme in ("euler", "cn", "esdirk4"):
             sol, _, t = timed(lambda s=scheme: march_layer(
                 kin, n_cells=nz, dx=None if s == "esdirk4" else 1.0 / nx, tol=1e-5, scheme=s,
-                **common))
+                # the adaptive march lands on the stations (sol.at takes the nearest step)
+                **({"stations": STATIONS} if s == "esdirk4" else {}), **common))
             sols[scheme] = sol
             row[scheme] = (float(np.abs(sample(sol, z_ref) - R).max()), t, sol.march.steps)
         # the 2-D solution undershoots at the no-slip inlet corner on coarse x grids: measured

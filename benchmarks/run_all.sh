@@ -39,7 +39,14 @@ $MPI $PY benchmarks/bench_modulated.py --parts fig42 --json benchmarks/out/modul
 $MPI $PY benchmarks/bench_modulated.py --parts wedge --json benchmarks/out/modulated_wedge.json
 $MPI $PY benchmarks/bench_discharge.py --save benchmarks/out/discharge
 $MPI $PY benchmarks/bench_fill.py --reference 4:10:0.01:16:0.03 \
-    --settings 8:20:0.02:8:0.06 6:15:0.02:8:0.03 --save benchmarks/out/fill
+    --settings 8:20:0.02:8:0.06 6:15:0.02:8:0.03 5:12:0.015:8:0.03 --save benchmarks/out/fill
+# the figure runs whose numbers BENCHMARKS.md quotes
+for scene in modulated_fig42 modulated_fig46 modulated_fig47 hopper_fill_fig57 hopper_discharge; do
+    $MPI $PY -m femseg run demos/$scene.toml --out benchmarks/out/runs/$scene --overwrite || true
+done
+$MPI $PY demos/modulated_fig43.py --out benchmarks/out/runs/fig43
+$MPI $PY demos/modulated_propagating.py --out benchmarks/out/runs/propagating
+$MPI $PY demos/hopper_fill_modulated.py --out benchmarks/out/runs/fill_duty || true
 # issue 14: what the run checks cost
 $MPI $PY benchmarks/bench_checks.py --steps 100 --repeats 2 | tee benchmarks/out/checks.txt
 # issue 9: same-run speed of a base revision against this one (needs a bootstrapped worktree)

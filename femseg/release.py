@@ -13,7 +13,8 @@ under a key that is the same on every rank (the registration count of the commun
 owners are created by collective code, in the same order on every rank). :func:`release_pending`
 destroys, collectively, the queued objects whose key every rank of the communicator has queued, in
 key order. It runs at every registration (collective by construction), so the queue stays short;
-tests also call it after each test. Objects on a one-rank communicator are destroyed at once.
+tests also call it after each test. It checks that every rank has registered the same number of
+owners on the group (else a key would name different objects on different ranks) and raises. Objects on a one-rank communicator are destroyed at once.
 An explicit :meth:`Release.now` (collective, called on every rank) destroys at once as well.
 
 Left to petsc4py instead, a dropped parallel object goes to a deferred list on its communicator
@@ -23,7 +24,6 @@ owned the communicator is gone (:mod:`femseg.communicators`, mechanism 2).
 
 from __future__ import annotations
 
-import itertools
 import weakref
 from typing import Any
 
@@ -32,7 +32,7 @@ from mpi4py import MPI
 
 __all__ = ["Release", "destroy_petsc_objects", "release_pending", "release_when_dropped"]
 
-_counters: dict[tuple[int, ...], itertools.count] = {}
+_registered: dict[tuple[int, ...], int] = {}  # owners registered per group (the next key)
 _pending: dict[tuple[int, ...], dict[int, tuple[Any, ...]]] = {}
 _NONE = np.iinfo(np.int64).max  # "no key queued" in the reductions of release_pending
 
@@ -65,7 +65,8 @@ class Release:
         self._group = _group_key(comm) if comm.Get_size() > 1 else None
         if self._group is not None:
             release_pending(comm, group=self._group)
-            self._key = next(_counters.setdefault(self._group, itertools.count()))
+            self._key = _registered.get(self._group, 0)
+            _registered[self._group] = self._key + 1
         self._finalizer = weakref.finalize(owner, self._queue)
         self._finalizer.atexit = False  # PETSc's own finalisation frees what is left at exit
 
@@ -103,8 +104,14 @@ def release_pending(comm: MPI.Comm, *, group: tuple[int, ...] | None = None) -> 
     # Buffer collectives only: a pickle-based one (allgather) attaches mpi4py's lock table to a
     # mesh communicator, and mpi4py 4.1 leaves its global lock held when such a communicator is
     # freed while a Python exception is being raised (every later pickle collective hangs).
+    count = _registered.get(group, 0)
     span = np.array([keys.min(), -keys.max()] if keys.size else [_NONE, _NONE], dtype=np.int64)
+    span = np.append(span, [count, -count])
     comm.Allreduce(MPI.IN_PLACE, span, op=MPI.MIN)
+    if span[2] != -span[3]:  # a key would name different owners on different ranks
+        raise RuntimeError(
+            f"femseg.release: the ranks of communicator group {group} registered between "
+            f"{span[2]} and {-span[3]} PETSc owners (registration must be collective)")
     lo, hi = int(span[0]), -int(span[1])
     if lo > hi:
         return 0

@@ -16,6 +16,7 @@ from dolfinx import fem, mesh
 from mpi4py import MPI
 
 from femseg.linear import LinearSolver
+from femseg import release
 from femseg.release import release_pending
 
 
@@ -84,3 +85,20 @@ def test_explicit_destroy_is_immediate_and_not_repeated(collector_off):
     del solver
     gc.collect()
     assert release_pending(comm) == 0  # the finaliser was detached: nothing queued
+
+
+def test_unequal_registrations_are_refused_on_every_rank(collector_off):
+    """If the ranks' registration counts differ, keys would name different owners on different
+    ranks: release_pending raises on every rank instead of destroying mismatched objects."""
+    comm = MPI.COMM_WORLD
+    if comm.size == 1:
+        pytest.skip("needs two ranks to disagree")
+    group = release._group_key(comm)
+    saved = release._registered.get(group, 0)
+    if comm.rank == 0:
+        release._registered[group] = saved + 1
+    try:
+        with pytest.raises(RuntimeError, match="registration must be collective"):
+            release_pending(comm)
+    finally:
+        release._registered[group] = saved

@@ -171,11 +171,16 @@ def test_initial_bed_is_the_march_deposit(n_z):
     C = mh._wedge_initial(system, run.problem.domain, run.setup, initial, g)
     xz = system.V.tabulate_dof_coordinates()[:, :2]
     bed = (xz[:, 1] - g.h0) / g.delta < -1.0 - 1e-6
-    want = np.interp(np.clip(xz[bed, 0] / g.W, 0.0, 1.0), x_bottom, c_bottom[:, 0])
-    assert bed.any() and np.abs(C[bed, 0] - want / (want + np.interp(
-        np.clip(xz[bed, 0] / g.W, 0.0, 1.0), x_bottom, c_bottom[:, 1]))).max() < 1e-12
-    assert np.abs(C.sum(axis=1) - 1.0).max() < 1e-12
-    assert C[bed, 0].max() - C[bed, 0].min() > 0.5  # the deposit is segregated along x
+    comm = MPI.COMM_WORLD
+    xt = np.clip(xz[bed, 0] / g.W, 0.0, 1.0)
+    small, large = (np.interp(xt, x_bottom, c_bottom[:, i]) for i in (0, 1))
+    assert comm.allreduce(int(bed.sum())) > 0
+    error = np.abs(C[bed, 0] - small / (small + large)).max(initial=0.0)
+    assert comm.allreduce(float(error), op=MPI.MAX) < 1e-12
+    assert np.abs(C.sum(axis=1) - 1.0).max(initial=0.0) < 1e-12
+    lo = comm.allreduce(float(C[bed, 0].min(initial=np.inf)), op=MPI.MIN)
+    hi = comm.allreduce(float(C[bed, 0].max(initial=-np.inf)), op=MPI.MAX)
+    assert hi - lo > 0.5  # the deposit is segregated along x
 
 
 def test_wedge_scene_resume_matches_uninterrupted(mpi_tmp_path, monkeypatch):

@@ -122,6 +122,19 @@ def test_wrong_unit_and_out_of_range_name_the_key(mpi_tmp_path, capsys):
     assert code == 2 and "unknown scene kind 'volcano'" in err and "chute, heap" in err
 
 
+@pytest.mark.parametrize(("setting", "field"), [
+    ("n_cells = 1000000000", "numerics.n_cells"),  # issue 14: killed by the kernel at 22 GB
+    ('path = "2d"\nnx = 100000\nnz = 100000', "numerics.nx"),
+])
+def test_a_chute_too_big_for_the_machine_is_refused_before_allocating(mpi_tmp_path, capsys,
+                                                                       setting, field):
+    text = TINY.format(extra="").replace("n_cells = 24", setting)
+    scene = write_scene(mpi_tmp_path, "huge.toml", text)
+    code, _, err = cli(capsys, ["run", str(scene), "--out", str(mpi_tmp_path / "h"), "--quiet"])
+    assert code == 2 and f"femseg: error: {field}: the run would need about" in err
+    assert "this machine has" in err and not (mpi_tmp_path / "h").exists()
+
+
 @pytest.mark.parametrize(("fault", "status", "words"), [
     ("[model]\nc_max = 1.73\nc_min = -0.12\n", 3, "bounds: c in [-0.12, 1.73]"),
     ("[model]\ndrift = 0.75\n", 3, "sum_c"),

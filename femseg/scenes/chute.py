@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import dolfinx_solver  # noqa: F401  (must precede dolfinx)
 
+import math
 import time
 from typing import Any
 
@@ -504,6 +505,23 @@ def _diagnostics(sol: LayerSolution) -> dict[str, Any]:
     }
 
 
+def _guard_size(run: SceneRun, numerics: Params, *, n_species: int) -> None:
+    """Refuse, before allocating, a march or 2-D mesh whose memory exceeds the machine's.
+
+    The march keeps every accepted step's profile (at least one per fixed step ``1/dx``; 200 is
+    taken for the adaptive march); the 2-D path solves ``(nx + 1)(nz + 1)`` dofs per species.
+    """
+    if numerics["path"] in ("march", "both"):
+        dx = numerics["dx"]
+        stored = math.ceil(1.0 / dx) if dx else 200
+        run.guard_resources(n_species=n_species, n_dofs=numerics["n_cells"] + 1, n_steps=stored,
+                            stored_steps=stored, field="numerics.n_cells")
+    if numerics["path"] in ("2d", "both"):
+        run.guard_resources(n_species=n_species,
+                            n_dofs=(numerics["nx"] + 1) * (numerics["nz"] + 1),
+                            field="numerics.nx")
+
+
 def run(config: Params, out: OutputDir, *, comm: MPI.Comm = MPI.COMM_WORLD, quiet: bool = False,
         resume: bool = False) -> dict:
     """Run one chute scene and write its outputs (:class:`~femseg.scenes.base.SceneRun`).
@@ -517,6 +535,7 @@ def run(config: Params, out: OutputDir, *, comm: MPI.Comm = MPI.COMM_WORLD, quie
         if run.finished:
             return run.data
         case = make_case(config)
+        _guard_size(run, config.numerics, n_species=len(case.sizes))
         start = time.perf_counter()
         run.start(groups=case.groups_summary(), species={
             "sizes_mm": case.sizes, "large": case.large, "medium": case.medium,

@@ -14,7 +14,8 @@ owners are created by collective code, in the same order on every rank). :func:`
 destroys, collectively, the queued objects whose key every rank of the communicator has queued, in
 key order. It runs at every registration (collective by construction), so the queue stays short;
 tests also call it after each test. It checks that every rank has registered the same number of
-owners on the group (else a key would name different objects on different ranks) and raises. Objects on a one-rank communicator are destroyed at once.
+owners on the group (else a key would name different objects on different ranks) and raises.
+Objects on a one-rank communicator are destroyed at once.
 An explicit :meth:`Release.now` (collective, called on every rank) destroys at once as well.
 
 Left to petsc4py instead, a dropped parallel object goes to a deferred list on its communicator

@@ -45,6 +45,8 @@ __all__ = ["GRACE_S", "Outcome", "Settler", "abort", "outcome_of"]
 
 GRACE_S = float(os.environ.get("FEMSEG_ABORT_GRACE", "10"))
 """Seconds a failing rank waits for the others before it aborts the job (env FEMSEG_ABORT_GRACE)."""
+ABORT_DRAIN_S = 0.5
+"""Seconds between the failing rank's message and ``MPI_Abort`` (the launcher delivers it)."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -162,4 +164,7 @@ def abort(outcome: Outcome, *, note: str = "") -> None:
     label = "interrupted" if outcome.kind == "interrupted" else "error"
     print(f"femseg: {label}: {outcome.message}{where}{note}", file=sys.stderr, flush=True)
     sys.stdout.flush()
+    # MPI_Abort tears the job down at once; the launcher forwards a rank's stderr asynchronously
+    # and can drop the line just written (seen in a fresh-clone test run: exit 3, empty stderr).
+    time.sleep(ABORT_DRAIN_S)
     MPI.COMM_WORLD.Abort(outcome.status)

@@ -373,11 +373,18 @@ class SpeciesSystem:
     def bounds(self, C: np.ndarray | None = None) -> tuple[float, float]:
         """Global (min, max) concentration over all species; ``(-inf, inf)`` if one is NaN."""
         C = self.C if C is None else C
-        own = C[: self.n_owned]
-        finite = bool(np.isfinite(own).all())
-        lo = self.comm.allreduce(own.min(initial=np.inf) if finite else -np.inf, op=MPI.MIN)
-        hi = self.comm.allreduce(own.max(initial=-np.inf) if finite else np.inf, op=MPI.MAX)
+        lo, hi = local_extremes(C[: self.n_owned])
+        lo = self.comm.allreduce(lo, op=MPI.MIN)
+        hi = self.comm.allreduce(hi, op=MPI.MAX)
         return lo, hi
+
+
+def local_extremes(C: np.ndarray) -> tuple[float, float]:
+    """(min, max) of ``C`` on this rank; ``(-inf, inf)`` if a value is not finite, so that a NaN
+    fails every bounds check instead of slipping past ``min``/``max``; ``(inf, -inf)`` if empty."""
+    if not np.isfinite(C).all():
+        return -np.inf, np.inf
+    return float(C.min(initial=np.inf)), float(C.max(initial=-np.inf))
 
 
 def _with_metadata(terms: TransportTerms, metadata: dict) -> TransportTerms:

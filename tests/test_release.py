@@ -92,7 +92,7 @@ def test_unequal_registrations_are_refused_on_every_rank(collector_off):
     ranks: release_pending raises on every rank instead of destroying mismatched objects."""
     comm = MPI.COMM_WORLD
     if comm.size == 1:
-        pytest.skip("needs two ranks to disagree")
+        pytest.skip("one rank cannot disagree with itself: runs in the 2-rank suite of make test")
     group = release._group_key(comm)
     saved = release._registered.get(group, 0)
     if comm.rank == 0:

@@ -121,3 +121,12 @@ def test_bad_march_controls(control, field):
     with pytest.raises(FemsegError) as info:
         MarchControl(**control)
     assert info.value.field == field
+
+
+def test_a_nan_fails_every_bounds_check():
+    """The extremes every bounds tracker uses: a NaN gives (-inf, inf), never the finite rest."""
+    from femseg.species import local_extremes
+
+    assert local_extremes(np.array([[0.2, 0.8], [0.1, 0.9]])) == (0.1, 0.9)
+    assert local_extremes(np.array([[0.2, np.nan], [0.1, 0.9]])) == (-np.inf, np.inf)
+    assert local_extremes(np.empty((0, 2))) == (np.inf, -np.inf)

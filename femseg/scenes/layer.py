@@ -70,7 +70,7 @@ from scipy.interpolate import RegularGridInterpolator
 from femseg.errors import FemsegError, require_choice, require_int, require_positive
 from femseg.forms.transport import SpeciesData, TransportTerms, species_step_form
 from femseg.marching import MarchControl, MarchReport, MarchStep, StageFailure, march
-from femseg.species import PicardOptions, SpeciesIntegrals, SpeciesSystem
+from femseg.species import PicardOptions, SpeciesIntegrals, SpeciesSystem, local_extremes
 
 __all__ = [
     "BOUNDS_TOLERANCE",
@@ -761,9 +761,8 @@ def march_layer(
 
     def observe(step: MarchStep) -> None:
         C = step.C
-        finite = bool(np.isfinite(C).all())  # a NaN must fail the bounds, not slip past min()
-        state["lo"] = min(state["lo"], float(C.min()) if finite else -np.inf)
-        state["hi"] = max(state["hi"], float(C.max()) if finite else np.inf)
+        lo, hi = local_extremes(C)
+        state["lo"], state["hi"] = min(state["lo"], lo), max(state["hi"], hi)
         state["drift"] = max(state["drift"], float(np.abs(C.sum(axis=1) - 1.0).max()))
         state["C"] = C
         error = failure((state["lo"], state["hi"]))

@@ -124,6 +124,7 @@ from femseg.scenes.base import SceneRun
 from femseg.scenes.mixture_input import build_mixture, mixture_section
 from femseg.segregation import SizeSegregation
 from femseg.segregation_operator import PrecomputedStep
+from femseg.species import local_extremes
 from femseg.timestepping import StepControl, TimeStepper
 
 __all__ = [
@@ -1189,10 +1190,8 @@ class LayerProblem:
 
     def bounds(self, C: np.ndarray | None = None) -> tuple[float, float]:
         """Global (min, max) concentration; ``(-inf, inf)`` if any value is not finite."""
-        C = (self.C if C is None else C)[: self.n_owned]
-        finite = bool(np.isfinite(C).all())
-        return (self.comm.allreduce(float(C.min()) if finite else -np.inf, op=MPI.MIN),
-                self.comm.allreduce(float(C.max()) if finite else np.inf, op=MPI.MAX))
+        lo, hi = local_extremes((self.C if C is None else C)[: self.n_owned])
+        return self.comm.allreduce(lo, op=MPI.MIN), self.comm.allreduce(hi, op=MPI.MAX)
 
 
 

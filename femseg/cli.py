@@ -100,14 +100,16 @@ def _run_params(args: argparse.Namespace) -> int:
     if args.sizes is not None:
         if args.C_D is not None or args.d is not None:
             raise FemsegError("C-D" if args.C_D is not None else "d",
-                              "only applies to --densities", "--B with --sizes")
+                              "only applies to --densities",
+                              "--d and --C-D with --densities; --B with --sizes")
         field, units = "sizes", "mm"
         values = _parse_list(field, args.sizes, units)
         model = SizeSegregation(B=0.26 if args.B is None else args.B)
         constants = {"B": {"value": model.B, "units": "1"}}
     else:
         if args.B is not None:
-            raise FemsegError("B", "only applies to --sizes", "--C-D and --d with --densities")
+            raise FemsegError("B", "only applies to --sizes",
+                              "--B with --sizes; --C-D and --d with --densities")
         if args.d is None:
             raise FemsegError("d", "is required with --densities", "a diameter > 0 mm")
         field, units = "densities", "kg/m^3"

@@ -58,6 +58,7 @@ __all__ = [
     "load_scene",
     "parse_quantity",
     "parse_value",
+    "read_toml",
     "register_scene",
     "register_schema",
     "registered_kinds",
@@ -163,9 +164,10 @@ def parse_value(path: str, text: str | float, units: str) -> float:
     unit = file_unit(units)
     if isinstance(text, str):
         try:
-            return require_finite(path, float(text))
+            number = float(text)
         except ValueError:
             return parse_quantity(path, text, unit)
+        return require_finite(path, number)
     return require_finite(path, text)
 
 
@@ -554,6 +556,24 @@ def registered_kinds() -> list[str]:
     return sorted(_SCHEMAS)
 
 
+def read_toml(path: str | Path) -> dict[str, Any]:
+    """The parsed TOML file ``path`` (parsed only: :mod:`tomllib`, nothing evaluated).
+
+    Raises:
+        FemsegError: ``scene``, for a file that cannot be read or is not TOML.
+    """
+    path = Path(path)
+    try:
+        return tomllib.loads(path.read_text(encoding="utf-8"))
+    except OSError as err:
+        raise FemsegError("scene", f"cannot read {str(path)!r}: {err.strerror}",
+                          "an existing, readable scene file") from None
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as err:
+        raise FemsegError("scene", f"{str(path)!r} is not valid TOML: {err}",
+                          'a TOML file (key = value lines, [section] headers, strings in "")'
+                          ) from None
+
+
 def load_scene(path: str | Path) -> tuple[str, Params]:
     """Read and validate a scene file (works in any program, not only the CLI).
 
@@ -570,13 +590,7 @@ def load_scene(path: str | Path) -> tuple[str, Params]:
         FemsegError: unreadable file, invalid TOML, unknown scene kind (listing the registered
             ones), or any validation error.
     """
-    path = Path(path)
-    try:
-        raw = tomllib.loads(path.read_text(encoding="utf-8"))
-    except OSError as err:
-        raise FemsegError("scene", f"cannot read {str(path)!r}: {err.strerror}") from None
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as err:
-        raise FemsegError("scene", f"{str(path)!r} is not valid TOML: {err}") from None
+    raw = read_toml(path)
     if "scene" not in raw:
         kinds = ", ".join(scene_kinds()) or "(none installed)"
         raise FemsegError("scene", 'missing required top-level key scene = "<kind>"',

@@ -12,6 +12,7 @@ The model is deliberately simple and errs on the large side (bytes, global over 
            + n_dofs * BYTES_PER_DOF                    # mesh, sparsity, matrices, KSP/ILU
            + n_dofs * n_species * BYTES_PER_SPECIES_DOF   # C, C_old, C_older, rhs, work
            + 8 * n_dofs * n_species * stored_steps    # fields kept for output (marching)
+           + n_species**2 * BYTES_PER_SPECIES_PAIR     # S, kappa / Lambda and their work copies
     time   = SECONDS_PER_SPECIES_DOF_STEP * n_species * n_dofs * n_steps / ranks
 
 The time is an order of magnitude (a Picard sweep costs one scalar solve per species), reported
@@ -31,6 +32,7 @@ __all__ = ["available_memory", "estimate_resources", "format_bytes", "guard_reso
 BASE_BYTES = 300e6
 BYTES_PER_DOF = 2000.0
 BYTES_PER_SPECIES_DOF = 80.0
+BYTES_PER_SPECIES_PAIR = 32.0
 SECONDS_PER_SPECIES_DOF_STEP = 2e-6
 MEMORY_FRACTION = 0.8
 """A run may use at most this fraction of the memory available when it starts."""
@@ -91,7 +93,8 @@ def estimate_resources(*, n_species: int, n_dofs: int, n_steps: int = 1, stored_
     stored_steps = require_int("stored_steps", stored_steps, 0)
     ranks = require_int("ranks", ranks, 1)
     memory = (ranks * BASE_BYTES + n_dofs * BYTES_PER_DOF
-              + float(n_dofs) * n_species * (BYTES_PER_SPECIES_DOF + 8.0 * stored_steps))
+              + float(n_dofs) * n_species * (BYTES_PER_SPECIES_DOF + 8.0 * stored_steps)
+              + float(n_species)**2 * BYTES_PER_SPECIES_PAIR)
     seconds = SECONDS_PER_SPECIES_DOF_STEP * float(n_species) * n_dofs * max(n_steps, 1) / ranks
     return {"memory_bytes": memory, "time_s": seconds, "n_species": n_species, "n_dofs": n_dofs,
             "n_steps": n_steps, "stored_steps": stored_steps, "ranks": ranks}
@@ -99,7 +102,8 @@ def estimate_resources(*, n_species: int, n_dofs: int, n_steps: int = 1, stored_
 
 def guard_resources(*, n_species: int, n_dofs: int, n_steps: int = 1, stored_steps: int = 0,
                     field: str, ranks: int = 1, available: float | None = None,
-                    fraction: float = MEMORY_FRACTION) -> dict[str, Any]:
+                    fraction: float = MEMORY_FRACTION, change: str | None = None
+                    ) -> dict[str, Any]:
     """Refuse a run whose estimated memory exceeds ``fraction`` of the available memory.
 
     Call it on every rank with the same global numbers (it does not communicate), before any
@@ -110,6 +114,8 @@ def guard_resources(*, n_species: int, n_dofs: int, n_steps: int = 1, stored_ste
         field: the input key that sets the size (``"numerics.n_cells"``), named in the error.
         available: bytes available (default: :func:`available_memory`).
         fraction: the share of the available memory a run may use.
+        change: what to do with ``field`` (default ``"reduce <field>"``; a cell size is
+            increased).
 
     Returns:
         The estimate, with ``available_bytes``, for ``summary.json``.
@@ -130,6 +136,7 @@ def guard_resources(*, n_species: int, n_dofs: int, n_steps: int = 1, stored_ste
             f"the run would need about {format_bytes(need)} of memory ({n_species} species x "
             f"{n_dofs} dofs x {n_steps} steps, {stored_steps} stored; about {hours:.3g} h) but "
             f"this machine has {format_bytes(free)} available",
-            f"a size needing at most {format_bytes(fraction * free)}: reduce {field}",
+            f"a size needing at most {format_bytes(fraction * free)}: "
+            f"{change or 'reduce ' + field}",
         )
     return estimate

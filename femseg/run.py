@@ -5,8 +5,9 @@ schema at import (:func:`femseg.config.register_schema`) and exposes
 ``run(config, out, *, comm, quiet=False, resume=False) -> dict`` that writes ``summary.json`` and
 its other outputs into the :class:`~femseg.output.OutputDir` ``out`` through one
 :class:`femseg.scenes.base.SceneRun`. :func:`run_scene` reads the TOML's top-level
-``scene = "<kind>"``, validates the file (an unknown kind lists the valid ones), and only then
-creates and locks the output directory (default ``runs/<scene-file-stem>``) and calls ``run``.
+``scene = "<kind>"``, validates the file (an unknown kind lists the valid ones), refuses a run
+too large for the machine's memory (:func:`femseg.sizes.guard_scene`), and only then creates and
+locks the output directory (default ``runs/<scene-file-stem>``) and calls ``run``.
 A bad input raised by the scene before it wrote anything leaves no directory behind.
 
 Exit statuses of the commands (:func:`femseg.errors.exit_status`): 0 complete, 2 bad input, 3 a
@@ -36,7 +37,6 @@ import copy
 import importlib
 import itertools
 import json
-import tomllib
 from collections.abc import Mapping
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -44,9 +44,11 @@ from typing import TYPE_CHECKING, Any
 from mpi4py import MPI
 
 from femseg.config import (
-    Params, load_scene, scene_kinds, scene_module_name, schema_of, to_jsonable, validate,
+    Params, load_scene, read_toml, scene_kinds, scene_module_name, schema_of, to_jsonable,
+    validate,
 )
 from femseg.errors import FemsegError, RunFailed
+from femseg.sizes import guard_scene
 
 if TYPE_CHECKING:  # femseg.output imports DOLFINx: loaded only when a scene runs
     from femseg.output import OutputDir
@@ -56,15 +58,6 @@ __all__ = ["PRODUCER", "add_run", "add_sweep", "expand_sweep", "run_scene", "run
 
 PRODUCER = "femseg run"
 """Producer recorded in the lock of the directories ``femseg run`` and ``femseg sweep`` write."""
-
-
-def _read_toml(path: Path) -> dict[str, Any]:
-    try:
-        return tomllib.loads(path.read_text(encoding="utf-8"))
-    except OSError as err:
-        raise FemsegError("scene", f"cannot read {str(path)!r}: {err.strerror}") from None
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as err:
-        raise FemsegError("scene", f"{str(path)!r} is not valid TOML: {err}") from None
 
 
 def scene_module(kind: Any):
@@ -110,6 +103,7 @@ def run_scene(path: str | Path, *, out: str | Path | None = None, overwrite: boo
     path = Path(path)
     kind, params = load_scene(path)
     module = scene_module(kind)
+    guard_scene(kind, params, ranks=comm.size)
     target = _output_dir(path, out, overwrite=overwrite, resume=resume, comm=comm)
     try:
         summary = module.run(params, target, comm=comm, quiet=quiet, resume=resume)
@@ -130,6 +124,10 @@ def _set_path(table: dict[str, Any], dotted: str, value: Any) -> None:
             raise FemsegError(f"sweep.{dotted}", f"{key!r} is not a table", "a dotted key path")
         node = child
     node[keys[-1]] = value
+
+
+def _case_text(case: Mapping[str, Any]) -> str:
+    return ", ".join(f"{key} = {value!r}" for key, value in case.items())
 
 
 def expand_sweep(raw: Mapping[str, Any]) -> tuple[str, list[dict[str, Any]], list[Params]]:
@@ -176,7 +174,7 @@ def run_sweep(path: str | Path, *, out: str | Path | None = None, overwrite: boo
     """Run every case of a sweep file on split communicators; returns (directory, summaries)."""
     path = Path(path)
     target = out if out is not None else Path("runs") / path.stem
-    return run_sweep_table(_read_toml(path), out=target, overwrite=overwrite, quiet=quiet,
+    return run_sweep_table(read_toml(path), out=target, overwrite=overwrite, quiet=quiet,
                            comm=comm, source=str(path))
 
 
@@ -194,6 +192,12 @@ def run_sweep_table(raw: Mapping[str, Any], *, out: str | Path, overwrite: bool 
 
     kind, cases, params = expand_sweep(raw)
     module = scene_module(kind)
+    for case, p in zip(cases, params, strict=True):
+        try:
+            guard_scene(kind, p, ranks=comm.size)
+        except FemsegError as err:
+            raise FemsegError(err.field, f"sweep case {_case_text(case)}: {err.message}",
+                              err.allowed) from None
     target = OutputDir.create(out, overwrite=overwrite, comm=comm, producer=PRODUCER)
 
     def one(item: tuple[int, Params], sub: MPI.Comm) -> dict:

@@ -33,7 +33,7 @@ from mpi4py import MPI
 
 from femseg import groups
 from femseg.config import OUTPUTS, Field, Params, Section, register_schema
-from femseg.errors import FemsegError
+from femseg.errors import FemsegError, format_values
 from femseg.kinematics.chute import ChuteProfile, make_chute_profile
 from femseg.output import FieldWriter, OutputDir, new_figure, plot_field, rgb_composite
 from femseg.marching import SCHEMES
@@ -42,6 +42,7 @@ from femseg.scenes.layer import (
     COUPLINGS, LayerKinematics, LayerSolution, march_layer, solve_layer_2d,
 )
 from femseg.segregation import SizeSegregation
+from femseg.sizes import ADAPTIVE_STEPS, Size, register_estimator
 from femseg.species import PicardOptions
 
 __all__ = [
@@ -171,6 +172,12 @@ class ChuteCase:
             raise FemsegError("mixture.sizes", f"got {n} species", "at least two species")
         order = np.argsort(self.sizes)
         self.small, self.large = int(order[0]), int(order[-1])
+        d_max = float(self.sizes[self.large])
+        if flow.delta <= d_max:
+            raise FemsegError("flow.delta", f"got {flow.delta:g} mm: a flowing layer thinner than "
+                              f"its largest particle ({d_max:g} mm)",
+                              f"({d_max:g}, inf) mm (a bare number is mm: write \"0.022 m\" "
+                              "for metres)")
         self.medium = int(order[1]) if n == 3 else None
         self.S = SizeSegregation(B=mix.B).matrix(self.sizes, field="mixture.sizes")
         self.kappa = groups.kappa(self.S)
@@ -201,7 +208,7 @@ class ChuteCase:
             return np.full(n, 1.0 / n)
         f = np.asarray(fractions, dtype=float)
         if f.size != n or abs(f.sum() - 1.0) > 1e-9:
-            raise FemsegError("mixture.fractions", f"got {list(f)}",
+            raise FemsegError("mixture.fractions", f"got {format_values(f)}",
                               f"{n} values summing to 1 (one per mixture.sizes entry)")
         return f
 
@@ -505,21 +512,24 @@ def _diagnostics(sol: LayerSolution) -> dict[str, Any]:
     }
 
 
-def _guard_size(run: SceneRun, numerics: Params, *, n_species: int) -> None:
-    """Refuse, before allocating, a march or 2-D mesh whose memory exceeds the machine's.
+def sizes(p: Params) -> list[Size]:
+    """The run's sizes for the resource guard (:mod:`femseg.sizes`), before allocating.
 
     The march keeps every accepted step's profile (at least one per fixed step ``1/dx``; 200 is
     taken for the adaptive march); the 2-D path solves ``(nx + 1)(nz + 1)`` dofs per species.
     """
+    numerics, n_species = p.numerics, len(p.mixture.sizes)
+    out = []
     if numerics["path"] in ("march", "both"):
         dx = numerics["dx"]
-        stored = math.ceil(1.0 / dx) if dx else 200
-        run.guard_resources(n_species=n_species, n_dofs=numerics["n_cells"] + 1, n_steps=stored,
-                            stored_steps=stored, field="numerics.n_cells")
+        stored = math.ceil(1.0 / dx) if dx else ADAPTIVE_STEPS
+        out.append(Size("numerics.n_cells", n_species, numerics["n_cells"] + 1, stored, stored))
     if numerics["path"] in ("2d", "both"):
-        run.guard_resources(n_species=n_species,
-                            n_dofs=(numerics["nx"] + 1) * (numerics["nz"] + 1),
-                            field="numerics.nx")
+        out.append(Size("numerics.nx", n_species, (numerics["nx"] + 1) * (numerics["nz"] + 1)))
+    return out
+
+
+register_estimator("chute", sizes)
 
 
 def run(config: Params, out: OutputDir, *, comm: MPI.Comm = MPI.COMM_WORLD, quiet: bool = False,
@@ -535,7 +545,8 @@ def run(config: Params, out: OutputDir, *, comm: MPI.Comm = MPI.COMM_WORLD, quie
         if run.finished:
             return run.data
         case = make_case(config)
-        _guard_size(run, config.numerics, n_species=len(case.sizes))
+        for size in sizes(config):
+            run.guard_resources(**size.guard_kwargs())
         start = time.perf_counter()
         run.start(groups=case.groups_summary(), species={
             "sizes_mm": case.sizes, "large": case.large, "medium": case.medium,

@@ -232,10 +232,24 @@ def build_model(config: Mapping[str, Any]) -> HeapModel:
         d_bar = m.d
         S = DensitySegregation(d=m.d, C_D=s.C_D).matrix(
             mix.values, allow_extrapolation=s.allow_extrapolation, field="mixture")
+    if m.property == "density":
+        d_max = m.d
+    else:
+        d_max = float(mix.bounds[-1] if mix.bounds is not None else mix.values.max())
+    if 1e3 * h.W < 10.0 * d_max:
+        raise FemsegError("heap.W", f"got {1e3 * h.W:g} mm: narrower than ten particles "
+                          f"({d_max:g} mm)", f"[{10.0 * d_max:g}, inf) mm (a bare number is mm: "
+                          "write \"0.69 m\" for metres)")
     if h.W_F >= h.W:
-        raise FemsegError("heap.W_F", f"got {h.W_F:g} m >= W = {h.W:g} m", f"[0, {h.W:g}) m")
+        raise FemsegError("heap.W_F", f"got {1e3 * h.W_F:g} mm >= W = {1e3 * h.W:g} mm",
+                          f"[0, {1e3 * h.W:g}) mm")
     L = h.L if h.L is not None else 1e3 * (h.W - h.W_F) / math.cos(math.radians(h.phi))
     delta = h.delta if h.delta is not None else 10.0 * d_bar
+    if delta >= L:
+        key = "heap.delta" if h.delta is not None else "heap.L"
+        raise FemsegError(key, f"the layer thickness delta = {delta:g} mm is not smaller than its "
+                          f"length L = {L:g} mm (the model needs delta/L << 1, ch. 3)",
+                          "delta < L (a bare number is mm)")
     kin = BoundedHeapKinematics(k=h.k)
     gamma_bar = h.k * h.q / (2.0 * delta**2)  # layer-mean shear rate of eq. (E.1), 1/s
     D = h.D if h.D is not None else groups.diffusion_from_shear(gamma_bar, d_bar,

@@ -103,6 +103,7 @@ from femseg.scenes.tumbler_output import (
     rotation_text,
     steady_figure,
 )
+from femseg.sizes import Size, register_estimator, species_count, species_key
 from femseg.species import PicardOptions, SpeciesIntegrals, SpeciesSystem
 from femseg.timestepping import StepControl, TimeStepper
 
@@ -254,7 +255,15 @@ def build_model(config: Mapping[str, Any]) -> TumblerModel:
     kin = TumblerKinematics(eps=eps)
     mix = build_mixture(m)
     if mix.n < 2:
-        raise FemsegError("mixture", "a single species does not segregate", "two or more species")
+        raise FemsegError("mixture.values" if m.distribution == "discrete" else "mixture.d_alpha",
+                          "a single species does not segregate", "two or more species")
+    d_max = float(mix.values.max()) if m.property == "size" else m.d
+    if eps * R <= d_max:
+        key = "tumbler.delta0" if tb.delta0 is not None else "tumbler.radius"
+        raise FemsegError(key, f"the flowing layer delta0 = {eps * R:g} mm (R = {R:g} mm) is "
+                          f"thinner than the largest particle ({d_max:g} mm)",
+                          f"delta0 = eps R > {d_max:g} mm: R > {d_max / eps:g} mm (a bare "
+                          "number is mm: write \"0.075 m\" for metres)")
     S = segregation_matrix(s, mix.values, property=m.property, d=m.d)
     d_bar = mix.mean() if m.property == "size" else m.d
     gamma = kin.mean_shear_rate(omega=tb.omega)
@@ -450,6 +459,22 @@ def estimated_dofs(*, eps: float, h_layer: float, h_bed: float) -> int:
     return int(1.15 * (layer / h_layer**2 + (0.5 * math.pi - layer) / h_bed**2)) + 1
 
 
+def sizes(p: Params) -> list[Size]:
+    """The run's sizes for the resource guard (:mod:`femseg.sizes`), from the inputs alone:
+    every species on :func:`estimated_dofs` dofs for ``t~_end / dt`` steps."""
+    nm, tb = p.numerics, p.tumbler
+    eps = tb.delta0 / tb.radius if tb.delta0 is not None else tb.eps
+    t_end = _schedule(p.run)[3]
+    return [Size("numerics.h_layer", species_count(p.mixture),
+                 estimated_dofs(eps=min(eps, 0.5), h_layer=nm.h_layer,
+                                h_bed=max(nm.h_bed, nm.h_layer)),
+                 max(1, math.ceil(t_end / nm.dt)), change="increase numerics.h_layer",
+                 species=species_key(p.mixture))]
+
+
+register_estimator("tumbler", sizes)
+
+
 class _Extremes:
     """Global min/max of c and max |sum c - 1| over every step (local per step, reduced on ask)."""
 
@@ -521,14 +546,12 @@ def _rotate(p: Params, out: OutputDir, scene: SceneRun) -> None:
     """The body of :func:`run` inside its :class:`~femseg.scenes.base.SceneRun`."""
     comm = scene.comm
     start = time.perf_counter()
+    for size in sizes(p):
+        scene.guard_resources(**size.guard_kwargs())
     model = build_model(p)
     nm, rn, outputs = p.numerics, p.run, p.outputs
     requested, full_turns, rotations, t_end = _schedule(rn)
     last = requested[-1] if requested else 0.0
-    scene.guard_resources(n_species=model.n, n_steps=math.ceil(t_end / nm.dt),
-                          n_dofs=estimated_dofs(eps=model.kinematics.eps, h_layer=nm.h_layer,
-                                                h_bed=max(nm.h_bed, nm.h_layer)),
-                          field="numerics.h_layer")
     problem = TumblerProblem(
         model, h_layer=nm.h_layer, h_bed=nm.h_bed, scheme=nm.scheme, dt=nm.dt, supg=nm.supg,
         supg_tau=nm.supg_tau, assembly=nm.assembly,

@@ -177,12 +177,13 @@ def _hopper_mesh(p: Mapping[str, Any]) -> tuple[int, str]:
     h_centre = min(nm["h_centre"] if nm["h_centre"] is not None else h_layer, h_bulk)
     width = nm["centre_width"] if nm["centre_width"] is not None else 0.5 * delta
     half = 0.5 * hp["W"]
-    parts = {
-        "numerics.h_bulk": _vertices(half * hp["H"], h_bulk),
-        "numerics.h_layer": _vertices(half / math.cos(math.radians(hp["eta"])) * delta, h_layer),
-        ("numerics.h_centre" if nm["h_centre"] is not None else "numerics.h_layer"):
-            _vertices(hp["H"] * width, h_centre),
-    }
+    centre = "numerics.h_centre" if nm["h_centre"] is not None else "numerics.h_layer"
+    parts: dict[str, int] = {}
+    for key, area, h in (("numerics.h_bulk", half * hp["H"], h_bulk),
+                         ("numerics.h_layer", half / math.cos(math.radians(hp["eta"])) * delta,
+                          h_layer),
+                         (centre, hp["H"] * width, h_centre)):
+        parts[key] = parts.get(key, 0) + _vertices(area, h)
     return sum(parts.values()) + 1, max(parts, key=parts.__getitem__)
 
 

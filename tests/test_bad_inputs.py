@@ -163,6 +163,8 @@ CHUTE_CASES = {
     "chute-x_end-zero": Case(CHUTE, {"domain.x_end": 0.0}, allowed=POS),
     "chute-station-negative": Case(CHUTE, {"domain.stations": [0.0, -0.1]},
                                    field="domain.stations[1]", allowed="[0, inf)"),
+    "chute-station-beyond-end": Case(CHUTE, {"domain.stations": [0.0, 1.5]},
+                                     allowed="[0, 1] (domain.x_end)"),
     "chute-2d-huge": Case(CHUTE, {"numerics.path": "2d", "numerics.nx": 100000,
                                   "numerics.nz": 100000}, field="numerics.nx", allowed=GUARD),
     "chute-picard_max-zero": Case(CHUTE, {"numerics.picard_max": 0}, allowed="[1, inf)"),

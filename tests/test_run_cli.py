@@ -209,3 +209,17 @@ def test_mpirun_two_ranks(tmp_path):
     summary = json.loads((out / "summary.json").read_text())
     assert summary["ranks"] == 2 and summary["status"] == "complete"
     assert (out / "fields.bp").is_dir()
+
+
+def test_a_heap_too_coarse_for_its_peclet_number_fails_naming_the_cells(mpi_tmp_path, capsys):
+    """Issue 14's "mesh too coarse for the Peclet number": an honest failed run (exit 3) that
+    names numerics.n_z and the cells needed, its summary kept (the bounds are measured)."""
+    demo = Path(__file__).resolve().parent.parent / "demos" / "heap_uniform.toml"
+    text = demo.read_text().replace("n_z = 200 ", "n_z = 4 ")
+    assert "n_z = 4 " in text
+    scene = write_scene(mpi_tmp_path, "coarse_heap.toml", text)
+    out = mpi_tmp_path / "coarse_heap"
+    code, _, err = cli(capsys, ["run", str(scene), "--out", str(out), "--quiet"])
+    assert code == 3 and "numerics.n_z" in err and "cells across the layer" in err, err
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["status"] == "failed" and "numerics.n_z" in summary["error"]

@@ -190,6 +190,7 @@ class ChuteCase:
         self.profile = _profile(params.profile)
         self.fractions = self._fractions(mix.fractions)
         self.inlet = self._inlet(params.inlet)
+        _stations(params)  # checked in set-up, before any mesh
 
     def _override_kappa(self, flow: Params) -> None:
         if self.medium is None or flow.kappa_lm is None or flow.kappa_ms is None:
@@ -301,7 +302,8 @@ def _stations(params: Params) -> np.ndarray:
     x_end = params.domain.x_end
     st = np.asarray(params.domain.stations, dtype=float)
     if np.any(st > x_end + 1e-12):
-        raise FemsegError("domain.stations", f"got {list(st)}", f"values in [0, {x_end:g}]")
+        raise FemsegError("domain.stations", f"got {format_values(st)}",
+                          f"values in [0, {x_end:g}] (domain.x_end)")
     return st
 
 

@@ -98,10 +98,11 @@ def perturbed(demo: str, changes: dict[str, Any]) -> dict[str, Any]:
 # -- the cases ------------------------------------------------------------------------------
 class Case:
     """One bad input: ``demo`` perturbed by ``changes`` (or raw ``text``, or CLI ``argv``);
-    the error must name ``field`` and mention ``allowed`` (a fragment of the allowed text)."""
+    the error must name ``field`` and mention ``allowed`` (fragments of the allowed text)."""
 
     def __init__(self, demo: str | None, changes: dict[str, Any] | None = None, *,
-                 field: str | None = None, allowed: str = "", text: str | None = None,
+                 field: str | None = None, allowed: str | tuple[str, ...] = "",
+                 text: str | None = None,
                  argv: list[str] | None = None, command: str = "run", xfail: str = "",
                  cwd_root: bool = False) -> None:
         self.demo, self.changes, self.text, self.argv = demo, changes or {}, text, argv
@@ -355,7 +356,8 @@ MODULATED_CASES = {
     "wedge-alpha-85": Case(WEDGE, {"wedge.alpha_1": 85.0}, allowed="(0, 80]"),
 }
 
-KINDS = "chute, heap, hopper, hopper_kinematics, modulated_heap, tumbler"
+KINDS = ("chute", "heap", "hopper", "hopper_kinematics", "modulated_heap", "tumbler")
+"""The scene kinds, each listed by a scene-kind error (other tests may register more)."""
 FILE_CASES = {
     "scene-missing": Case(CHUTE, {"scene": DELETE}, field="scene", allowed=KINDS),
     "scene-unknown": Case(CHUTE, {"scene": "volcano"}, field="scene", allowed=KINDS),
@@ -464,7 +466,10 @@ def test_bad_input_is_refused_clearly(case, mpi_tmp_path, capsys, monkeypatch, r
     assert status == 2, err
     assert err.startswith(f"femseg: error: {case.field}: "), err
     assert err.count("\n") == 1 and "Traceback" not in out + err, err
-    assert "(allowed: " in err and case.allowed in err.split("(allowed: ", 1)[1], err
+    assert "(allowed: " in err, err
+    allowed = err.split("(allowed: ", 1)[1]
+    fragments = case.allowed if isinstance(case.allowed, tuple) else (case.allowed,)
+    assert all(fragment in allowed for fragment in fragments), err
     assert "np.float64" not in err and "np.int64" not in err, err
     assert not (mpi_tmp_path / "out").exists(), "a rejected input left its directory behind"
 
@@ -473,7 +478,7 @@ def test_the_trial_covers_every_scene_kind_and_command():
     assert len(ALL) >= 100
     demos = {case.demo for case in ALL.values() if case.demo}
     kinds = {tomllib.loads((DEMOS / d).read_text())["scene"] for d in demos}
-    assert kinds == set(KINDS.split(", "))
+    assert kinds == set(KINDS)
     assert {"wedge", "switching"} <= {tomllib.loads((DEMOS / d).read_text())
                                       .get("run", {}).get("model", "switching") for d in demos}
     assert any("fill" in tomllib.loads((DEMOS / d).read_text()) for d in demos)

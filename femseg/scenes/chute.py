@@ -37,6 +37,7 @@ from femseg.errors import FemsegError, format_values
 from femseg.kinematics.chute import ChuteProfile, make_chute_profile
 from femseg.output import FieldWriter, OutputDir, new_figure, plot_field, rgb_composite
 from femseg.marching import SCHEMES
+from femseg.progress import Progress
 from femseg.scenes.base import SceneRun
 from femseg.scenes.layer import (
     COUPLINGS, LayerKinematics, LayerSolution, march_layer, solve_layer_2d,
@@ -307,8 +308,11 @@ def _stations(params: Params) -> np.ndarray:
     return st
 
 
-def solve(case: ChuteCase, *, comm: MPI.Comm = MPI.COMM_WORLD) -> dict[str, LayerSolution]:
+def solve(case: ChuteCase, *, comm: MPI.Comm = MPI.COMM_WORLD,
+          progress: Progress | None = None) -> dict[str, LayerSolution]:
     """Run the numerics path(s) of ``case``; returns ``{"march": ..., "2d": ...}`` as requested.
+
+    ``progress`` (1000 units over x~ of the march) is updated after every accepted step.
 
     Raises:
         FemsegError: naming the setting to change when a path fails or leaves [0, 1].
@@ -323,10 +327,19 @@ def solve(case: ChuteCase, *, comm: MPI.Comm = MPI.COMM_WORLD) -> dict[str, Laye
         raise FemsegError("numerics.supg", "'full' SUPG is a 2-D option: the march is Galerkin "
                           "across the layer and refuses results outside [0, 1]",
                           "'bulk' with path = 'march', or path = '2d' / 'both'")
+    done = [0]
+
+    def on_step(step) -> None:
+        if progress is not None:
+            units = round(1000 * step.x_new / x_end)
+            progress.update(units - done[0], x=f"{step.x_new:.3f}", its=step.iterations)
+            done[0] = units
+
     if num["path"] in ("march", "both"):
         out["march"] = march_layer(case.kinematics, n_cells=num.n_cells, scheme=num.scheme,
                                    tol=num.tol, dx=num.dx, coupling=num.coupling,
-                                   stations=_stations(case.params), record_steps=True, **common)
+                                   stations=_stations(case.params), record_steps=True,
+                                   on_step=on_step, **common)
     if num["path"] in ("2d", "both"):
         guess = out.get("march", "mixed")
         out["2d"] = solve_layer_2d(case.kinematics, nx=num.nx, nz=num.nz, guess=guess,
@@ -553,7 +566,8 @@ def run(config: Params, out: OutputDir, *, comm: MPI.Comm = MPI.COMM_WORLD, quie
         run.start(groups=case.groups_summary(), species={
             "sizes_mm": case.sizes, "large": case.large, "medium": case.medium,
             "small": case.small, "inlet": config.inlet.kind})
-        sols = solve(case, comm=comm)
+        with run.progress(1000, label="chute march") as bar:  # a 500-species march: minutes
+            sols = solve(case, comm=comm, progress=bar)
         main = sols.get("march", sols.get("2d"))
         run.summary.set(path=config.numerics["path"],
                         paths={k: _diagnostics(v) for k, v in sols.items()}, **_diagnostics(main))

@@ -168,6 +168,15 @@ CHUTE_CASES = {
                                      allowed="[0, 1] (domain.x_end)"),
     "chute-2d-huge": Case(CHUTE, {"numerics.path": "2d", "numerics.nx": 100000,
                                   "numerics.nz": 100000}, field="numerics.nx", allowed=GUARD),
+    "chute-slip-not-exponential": Case(CHUTE, {"profile.slip": 0.1}, allowed="exponential"),
+    "chute-k-not-exponential": Case(CHUTE, {"profile.k": 2.3}, allowed="exponential"),
+    "chute-inlet-table-sum": Case(CHUTE, {"inlet": {"kind": "table", "z": [0.0, 1.0], "species": [
+        {"c": [0.5, 0.5]}, {"c": [0.5, 0.5]}, {"c": [0.5, 0.5]}]}}, field="inlet.species",
+        allowed="sum_i c_i = 1"),
+    "chute-kappa-alone": Case(CHUTE, {"flow.kappa_lm": 0.5}, allowed="both keys"),
+    "chute-ratio-beyond-fit": Case(CHUTE, {"mixture.sizes": [1.0, 2.0, 10.0]},
+                                   allowed="allow_extrapolation"),
+    "chute-every-zero": Case(CHUTE, {"outputs.every": 0}, allowed="[1, inf)"),
     "chute-picard_max-zero": Case(CHUTE, {"numerics.picard_max": 0}, allowed="[1, inf)"),
 }
 
@@ -206,6 +215,10 @@ HEAP_CASES = {
     "heap-2d-huge": Case(HEAP, {"numerics.path": "2d", "numerics.nx_2d": 4000,
                                 "numerics.nz_2d": 4000}, field="numerics.nx_2d", allowed=GUARD),
     "heap-B-zero": Case(HEAP, {"segregation.B": 0.0}, allowed=POS),
+    "heap-L-shorter-than-delta": Case(HEAP, {"heap.L": 5.0}, field="heap.delta",
+                                      allowed="delta < L"),
+    "heap-petsc-nested": Case(HEAP, {"numerics.petsc": {"ksp": {"type": "gmres"}}},
+                              field="numerics.petsc.ksp", allowed="a string, number or bool"),
     "heap-unknown-key": Case(HEAP, {"heap.width": 690.0}, allowed="W_F"),
     "heap-rho0-negative": Case("heap_density.toml", {"mixture.rho0": -1000.0}, allowed=POS),
     "heap-density-d-zero": Case("heap_density.toml", {"mixture.d": 0.0}, allowed=POS),
@@ -240,6 +253,14 @@ TUMBLER_CASES = {
     "tumbler-values-one": Case(BI, {"mixture.values": [1.0]}, allowed="two"),
     "tumbler-fractions-sum": Case(BI, {"mixture.fractions": [0.6, 0.6]}, allowed="sum"),
     "tumbler-fractions-length": Case(BI, {"mixture.fractions": [0.2, 0.3, 0.5]}, allowed="2"),
+    "tumbler-data-lengths": Case(TUMBLER, {"data": [{"rotation": 1.0, "r": [0.1, 0.2],
+                                                     "value": [0.5]}]},
+                                 field="data[0].value", allowed="one value per radius"),
+    "tumbler-data-not-an-output": Case(TUMBLER, {"data": [{"rotation": 50.0, "r": [0.1],
+                                                           "value": [0.5]}]},
+                                       field="data[0].rotation", allowed="run.rotations"),
+    "tumbler-params-for-size-model": Case(TUMBLER, {"segregation.params": {"x": 1}},
+                                          allowed="registered"),
     "tumbler-value-string": Case(BI, {"mixture.values": [0.5, "big"]},
                                  field="mixture.values[1]", allowed=NUM),
 }
@@ -256,6 +277,9 @@ HOPPER_KINEMATICS_CASES = {
     "hk-cell-unknown": Case(HK, {"mesh.cell": "hexagon"}, allowed="triangle"),
     "hk-profile-height-negative": Case(HK, {"sampling.profile_heights": [-0.4]},
                                        field="sampling.profile_heights[0]", allowed="[0, inf)"),
+    "hk-h-coarser-than-outlet": Case(HK, {"mesh.h": 1e4}, allowed="W_o/2 = 30] mm"),
+    "hk-path-start-outside": Case(HK, {"sampling.path_starts": [1e4]},
+                                  field="sampling.path_starts[0]", allowed="[0, 200] mm"),
     "hk-total_height-in-metres-as-mm": Case(HK, {"geometry.total_height": 0.84}, allowed="mm"),
 }
 
@@ -282,6 +306,14 @@ HOPPER_CASES = {
     "hopper-outlet-wider-than-inlet": Case(HOPPER, {"hopper.W_o": 500.0}, allowed="W"),
     "hopper-W-in-metres-as-mm": Case(HOPPER, {"hopper.W": 0.4}, field="hopper.W_o",
                                      allowed="W = 0.4) mm"),
+    "hopper-H-below-converging-section": Case(HOPPER, {"hopper.H": 100.0}, allowed="H_c"),
+    "hopper-state-file-unreadable": Case(HOPPER, {"initial.state": "file",
+                                                  "initial.file": "/no/such/state.npz"},
+                                         field="initial.file", allowed="state_"),
+    "hopper-heights-above-the-fill": Case(
+        HOPPER, {"run.heights": [5000.0]}, field="run.heights[0]", allowed="mm",
+        xfail="femseg/scenes/hopper.py:783 skips every run.heights above the surface without a "
+              "word: a height above hopper.H (840 mm) never gives a profile"),
     "hopper-unknown-key": Case(HOPPER, {"numerics.h_cell": 5.0}, allowed="h_layer"),
     "hopper-supg-unknown": Case(HOPPER, {"numerics.supg": "full"}, allowed="bulk"),
 }
@@ -305,6 +337,8 @@ FILL_CASES = {
                            allowed=GUARD),
     "fill-heap-numerics-scheme": Case(FILL, {"fill.heap_numerics": {"scheme": "rk4"}},
                                       field="fill.heap_numerics.scheme", allowed="esdirk4"),
+    "fill-heap-numerics-unknown": Case(FILL, {"fill.heap_numerics": {"bogus": 1}},
+                                       field="fill.heap_numerics.bogus", allowed="n_z"),
     "fill-unknown-key": Case(FILL, {"fill.rate": 1600.0}, allowed="W_f"),
 }
 
@@ -330,6 +364,16 @@ MODULATED_CASES = {
                                     field="mixture.fractions", allowed="sum"),
     "switching-preconditioner-unknown": Case(SWITCH, {"numerics.preconditioner": "amg"},
                                              allowed="lu"),
+    "switching-snapshot-after-the-run": Case(
+        SWITCH, {"run.snapshots": [50.0]}, field="run.snapshots[0]", allowed="cycles",
+        xfail="femseg/scenes/modulated_heap.py:1383 drops run.snapshots beyond run.cycles "
+              "without a word (50 of a 10-cycle run: no snapshot written)"),
+    "switching-phase-only-q": Case(SWITCH, {"phase": [{"q": 100.0}]}, field="phase[0].t",
+                                   allowed="q and t"),
+    "switching-phase-dimensionless-incomplete": Case(SWITCH, {"phase": [{"Lambda": 1.0,
+                                                                        "Pe": 5.0}]},
+                                                     field="phase[0].tau", allowed="all three"),
+    "switching-stations-empty": Case(SWITCH, {"analysis.stations": []}, allowed="non-empty"),
     "switching-threshold-one": Case(SWITCH, {"analysis.threshold": 1.0}, allowed="(0, 1)"),
     "propagating-feed-unknown": Case(TRACE, {"feed.kind": "square"}, allowed="sine",
                                      cwd_root=True),
@@ -342,6 +386,12 @@ MODULATED_CASES = {
               "the allowed text (an existing CSV file with columns t (s), q (mm^2/s))"),
     "propagating-front-cells-two": Case(TRACE, {"front.n_cells": 2}, allowed="[4, 20000]",
                                         cwd_root=True),
+    "propagating-ramp-without-rates": Case(TRACE, {"feed": {"kind": "ramp", "t_end": 10.0}},
+                                           field="feed.q_start", allowed="q_end"),
+    "propagating-sine-below-zero": Case(TRACE, {"feed": {"kind": "sine", "mean": 100.0,
+                                                         "amplitude": 500.0, "period": 5.0,
+                                                         "t_end": 10.0}},
+                                        field="feed.amplitude", allowed="[0, 100] mm^2/s"),
     "propagating-grid-huge": Case(TRACE, {"numerics.nx": 4000, "numerics.nz": 4000},
                                   field="numerics.nx", allowed=GUARD, cwd_root=True),
     "propagating-bed_depth-negative": Case(TRACE, {"run.bed_depth": -1.0}, allowed="[0, inf)",
@@ -353,6 +403,7 @@ MODULATED_CASES = {
     "wedge-bump-zero": Case(WEDGE, {"wedge.layer_bump": 0.0}, allowed="(0, 1]"),
     "wedge-grid-huge": Case(WEDGE, {"wedge.nx": 20000, "wedge.n_bed": 1000}, field="wedge.nx",
                             allowed=GUARD),
+    "wedge-no-step": Case(WEDGE, {"wedge.q2": 3500.0}, allowed="q1 = 3500"),
     "wedge-alpha-85": Case(WEDGE, {"wedge.alpha_1": 85.0}, allowed="(0, 80]"),
 }
 

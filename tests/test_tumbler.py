@@ -278,6 +278,7 @@ def test_steady_state_is_detected(mpi_tmp_path, measure):
                            steady_tol=0.05, checkpoint_every=1000, steady_measure=measure)
     config["numerics"]["dt"] = 0.2
     config["diffusion"] = {"D": 10.0}
+    del config["data"]  # compared at rotation 0.25, not an output here (refused as bad input)
     summary = tumbler.run(config, out, comm=comm, quiet=True)
     key = {"mean": "change", "snapshot": "snapshot"}[measure]
     changes = [c[key] for c in summary["steady"]["rotations"]]

@@ -254,6 +254,11 @@ class ChuteCase:
 
 
 def _profile(p: Params) -> ChuteProfile:
+    for key in ("k", "slip"):
+        if p[key] is not None and p.kind != "exponential":
+            raise FemsegError(f"profile.{key}", f"only applies to kind = 'exponential', not "
+                              f"{p.kind!r}", "profile.kind = 'exponential', or no profile."
+                              f"{key}")
     if p.kind == "bagnold":
         return make_chute_profile("bagnold", beta=p.beta)
     if p.kind == "exponential":

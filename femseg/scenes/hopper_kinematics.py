@@ -138,6 +138,9 @@ class HopperKinematicsCase:
         self.b = kinematic_length(self.d_bar, factor=mat.b_factor)
         self.C_D = mat.C_D
         self.q_d = p.flow.q_d * MM**2
+        if mesh.h > 0.5 * g.W_o:
+            raise FemsegError("mesh.h", f"got {mesh.h:g} mm: coarser than half the outlet",
+                              f"(0, W_o/2 = {0.5 * g.W_o:g}] mm")
         self.h = mesh.h * MM
         self.grading_outlet, self.grading_centre = mesh.grading_outlet, mesh.grading_centre
         self.cell, self.half = mesh.cell, mesh.half

@@ -158,6 +158,10 @@ def segregation_model(s: Params, *, property: str, d: float | None = None) -> Se
     if kind not in segregation_kinds():
         raise FemsegError("segregation.model", f"unknown model {kind!r}",
                           "one of " + ", ".join(segregation_kinds()))
+    if kind in ("size", "density") and s.params:
+        raise FemsegError("segregation.params", f"the {kind} model takes no parameters table "
+                          "(its constants are segregation.B and segregation.C_D)",
+                          "[segregation.params] only with a registered segregation.model")
     if kind == "size":
         model: SegregationModel = SizeSegregation(B=s.B)
     elif kind == "density":

@@ -77,7 +77,7 @@ from mpi4py import MPI
 
 from femseg import groups
 from femseg.config import OUTPUTS, Field, Params, Section, register_schema, validate
-from femseg.errors import FemsegError, require_choice
+from femseg.errors import FemsegError, format_values, require_choice
 from femseg.forms.transport import TransportTerms
 from femseg.kinematics.tumbler import TUMBLER_EPS_DEFAULT, TumblerFlow, TumblerKinematics
 from femseg.meshes.tumbler import build_tumbler_mesh
@@ -237,6 +237,19 @@ class TumblerModel:
         return int(self.a.size)
 
 
+def _check_data(p: Params) -> None:
+    """Every ``[[data]]`` set is compared at one of ``run.rotations``, with a value per radius
+    (otherwise it would be silently left out of the RMSD)."""
+    rotations = sorted(set(p.run.rotations))
+    for k, entry in enumerate(p.data):
+        if len(entry.r) != len(entry.value):
+            raise FemsegError(f"data[{k}].value", f"got {len(entry.value)} values for "
+                              f"{len(entry.r)} radii data[{k}].r", "one value per radius")
+        if not any(abs(entry.rotation - r) < 1e-12 for r in rotations):
+            raise FemsegError(f"data[{k}].rotation", f"got {entry.rotation:g}, not an output "
+                              "rotation", "one of run.rotations: " + format_values(rotations))
+
+
 def build_model(config: Mapping[str, Any]) -> TumblerModel:
     """Mixture, segregation matrix and tumbler groups from validated scene parameters.
 
@@ -253,6 +266,7 @@ def build_model(config: Mapping[str, Any]) -> TumblerModel:
     else:
         eps = tb.eps
     kin = TumblerKinematics(eps=eps)
+    _check_data(p)
     mix = build_mixture(m)
     if mix.n < 2:
         raise FemsegError("mixture.values" if m.distribution == "discrete" else "mixture.d_alpha",

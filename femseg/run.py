@@ -24,10 +24,12 @@ slowest)::
     "flow.Pe" = [10, 100, 1000]
     "mixture.sizes" = [[1, 1.4, 3], [1, 2, 3], [1, 2.6, 3]]
 
-Every case is validated before anything runs, then the cases run side by side on split
-communicators (:func:`femseg.sweep.run_cases`), each into ``<out>/case_NNN``; the sweep's own
-``summary.json`` lists the cases, their swept values and their summaries. If the scene module
-defines ``sweep_figure(out, cases, summaries, *, comm)``, it is called to gather one figure.
+Every case is validated before anything runs (its schema, the resource guard and the scene's
+own input checks: its ``build_model`` or ``make_case``, which build no mesh), then the cases run
+side by side on split communicators (:func:`femseg.sweep.run_cases`), each into
+``<out>/case_NNN``; the sweep's own ``summary.json`` lists the cases, their swept values and
+their summaries. If the scene module defines ``sweep_figure(out, cases, summaries, *, comm)``,
+it is called to gather one figure.
 """
 
 from __future__ import annotations
@@ -192,9 +194,12 @@ def run_sweep_table(raw: Mapping[str, Any], *, out: str | Path, overwrite: bool 
 
     kind, cases, params = expand_sweep(raw)
     module = scene_module(kind)
+    check = getattr(module, "build_model", None) or getattr(module, "make_case", None)
     for case, p in zip(cases, params, strict=True):
         try:
             guard_scene(kind, p, ranks=comm.size)
+            if check is not None:
+                check(p)
         except FemsegError as err:
             raise FemsegError(err.field, f"sweep case {_case_text(case)}: {err.message}",
                               err.allowed) from None

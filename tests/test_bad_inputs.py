@@ -467,6 +467,9 @@ SWEEP_CASES = {
                                 allowed=KINDS, command="sweep"),
     "sweep-case-too-big": Case(CHUTE, {"sweep": {"numerics.n_cells": [24, 1_000_000_000]}},
                                field="numerics.n_cells", allowed=GUARD, command="sweep"),
+    "sweep-case-duplicated-sizes": Case(CHUTE, {"sweep": {"mixture.sizes": [[2.0, 3.2, 5.0],
+                                                                [2.0, 2.0, 5.0]]}},
+                                        field="mixture.sizes[1]", allowed=DUP, command="sweep"),
     "sweep-heap-case-too-big": Case(HEAP, {"sweep": {"mixture.d_alpha": [0.1, 1e-9]}},
                                     field="mixture.d_alpha", allowed=GUARD, command="sweep"),
 }

@@ -26,10 +26,7 @@ NO_OUTPUTS = {"fields": False, "profiles": False, "figures": False}
 
 
 def _scene(q2=1200.0, times=(0.0, 0.2, 0.4), **wedge):
-    # bounds are not checked at this coarse size (the scene's own check would fail the run:
-    # an 8 x 4 cell layer and bed under-resolve the segregation boundary layers)
     raw = {"phase": [{"q": 3500.0, "t": 1.0}], "run": {"model": "wedge", "checkpoint_every": 8},
-           "numerics": {"bounds_tol": 0.5},
            "wedge": {"q1": 3500.0, "q2": q2, "times": list(times), "nx": 23, "n_layer": 8,
                      "n_bed": 4, "dt": 0.025, "march_nz": 60, **wedge},
            "outputs": NO_OUTPUTS}
@@ -127,7 +124,7 @@ def test_wedge_budget_with_erosion_sum_and_front():
     """Fast -> slow (fig. 4.7 direction): the surface near the feed falls (erosion), the volume
     ledger closes per species to 1e-8 with the feed booked at c_in, sum c = 1, and the measured
     front stays within one column of sqrt(C t)."""
-    p = _scene()
+    p = _scene(scheme="cn")
     model = mh.build_model(p)
     run = mh.build_wedge_problem(p, model, comm=MPI.COMM_WORLD)
     problem, kin, g = run.problem, run.kinematics, run.geometry
@@ -185,7 +182,8 @@ def test_initial_bed_is_the_march_deposit(n_z):
 
 def test_wedge_scene_resume_matches_uninterrupted(mpi_tmp_path, monkeypatch):
     comm = MPI.COMM_WORLD
-    p = _scene(q2=6500.0, times=(0.0, 0.3))
+    # the smallest size found within the bounds check (8 layer rows leave c in [-0.14, 1.14])
+    p = _scene(q2=6500.0, times=(0.0, 0.3), nx=69, n_layer=48, n_bed=8, dt=0.01)
     straight = OutputDir.create(mpi_tmp_path / "straight", comm=comm)
     summary = mh.run(p, straight, comm=comm, quiet=True)
     assert summary["status"] == "complete", summary.get("error")
@@ -216,3 +214,66 @@ def test_wedge_scene_resume_matches_uninterrupted(mpi_tmp_path, monkeypatch):
     sa = summary["snapshots"]["t0.3s"]["surface"]
     sb = resumed["snapshots"]["t0.3s"]["surface"]
     assert np.abs(np.subtract(sa, sb)).max() < 1e-10
+
+
+def test_bed_upwind_diffusivity_is_first_order_upwind_of_the_band_motion():
+    """D_up = beta |w_m| dz / 2 per bed cell: with a uniform rise r the band node at fraction f
+    moves with f r, so a cell's D_up is beta r (z_centroid - z_bottom) / (2 n_bed) on uniform
+    rows (computed here from the centroid, independently of the vertex fractions); no rise, none."""
+    q1, g = 3500.0, GEOMETRY
+    flux = PropagatingFlux(feed=ConstantFeed(q=q1), W=g.W, A=1e4, n_cells=20)
+    d = build_wedge_mesh(g)
+    kin = WedgeKinematics(flux.flux, g, diffusivity=4.0, bed_upwind=0.7)
+    kin.update(0.0, d)
+    bed = d.cells("bed")
+    owned = int(np.count_nonzero(bed < d.mesh.topology.index_map(2).size_local))
+    assert MPI.COMM_WORLD.allreduce(owned) == 2 * g.nx * g.n_bed
+    x = d.mesh.geometry.x
+    z_centroid = x[d.mesh.geometry.dofmaps[0][bed], 1].mean(axis=1)
+    expected = 0.7 * (q1 / g.W) * (z_centroid - g.z_bottom) / (2.0 * g.n_bed)
+    D = kin.diffusivity.x.array
+    dofs = kin.diffusivity.function_space.dofmap.list[bed, 0]
+    assert np.allclose(D[dofs], expected, rtol=1e-10, atol=0.0)
+    layer = kin.diffusivity.function_space.dofmap.list[d.cells("layer"), 0]
+    assert np.allclose(D[layer], 4.0)  # the layer keeps its D
+    still = WedgeKinematics(lambda x, t: np.zeros_like(x), g, diffusivity=4.0, bed_upwind=1.0)
+    still.update(0.0, build_wedge_mesh(g))
+    assert np.all(still.diffusivity.x.array[dofs] == 0.0)
+
+
+def _band_excursion(scheme: str, bed_upwind: float) -> float:
+    """Largest excursion of the bed's c_small outside [0, 1] while a smooth small-particle
+    deposit boundary moves through the stretching band (see the test below)."""
+    p = _scene(q2=3500.35, times=(0.0, 1.0), n_bed=20, scheme=scheme, bed_upwind=bed_upwind)
+    model = mh.build_model(p)
+    run = mh.build_wedge_problem(p, model, comm=MPI.COMM_WORLD)
+    problem, g = run.problem, run.geometry
+    system = problem.system
+    xz = system.V.tabulate_dof_coordinates()[:, :2]
+    ramp = 6.0 * g.bed / 20  # c_small rises from 0 at the interface to 1 over six band rows
+    s = np.clip((g.h0 - g.delta - xz[:, 1]) / ramp, 0.0, 1.0)
+    C = np.column_stack([0.5 - 0.5 * np.cos(np.pi * s), 0.5 + 0.5 * np.cos(np.pi * s)])
+    system.set_state(C)
+    problem.start_ledger()
+    in_bed = ~g.nodes(xz).in_layer  # classification as built
+    worst = [0.0]
+
+    def on_step(stepper):
+        c = system.C_old[in_bed, 0]
+        worst[0] = max(worst[0], float(-c.min(initial=0.0)), float(c.max(initial=1.0)) - 1.0)
+
+    TimeStepper(problem, StepControl(scheme=scheme, dt=0.025)).run(1.0, on_step=on_step)
+    assert problem.budget_error().max() < 1e-8
+    return MPI.COMM_WORLD.allreduce(worst[0], op=MPI.MAX)
+
+
+@pytest.mark.parametrize("scheme", ["euler", "cn"])
+def test_band_upwinding_removes_the_dispersive_excursions(scheme):
+    """The heap rises uniformly (q ~ q1) and the band stretches under it: the bed's deposit
+    boundary (c_small 0 -> 1 over six rows) moves through the band's rows at Courant ~0.05.
+    Galerkin advection of it (bed_upwind = 0) leaves [0, 1] by 5-7 % (measured: Euler 0.048,
+    CN 0.068); D_up (beta = 1) cuts that at least tenfold (measured 0.0018, 0.0036: what is left
+    is the consistent mass matrix's, at a Courant number this small)."""
+    without, with_up = _band_excursion(scheme, 0.0), _band_excursion(scheme, 1.0)
+    assert without > 0.02
+    assert with_up < 0.1 * without, (without, with_up)

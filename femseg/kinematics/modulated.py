@@ -568,6 +568,15 @@ class WedgeKinematics:
     * Shear rate gamma_dot = d u/dz = Q_h (k/delta)^2 e^{k (z - h)/delta}/(1 - e^{-k}) in the layer
       (Q_h, h as P1 nodal fields), segregation along n = (0, 1) (normal to the mean slope), normal
       diffusion D in the layer, none in the bed (``diffusion = "normal"``, D chi).
+    * The bed is static, but its nodes move with the interface (the band stretches between its
+      fixed bottom and the layer bottom): relative to the mesh the deposit moves with -u_m, and
+      Galerkin/CN carries the sharp old-deposit/new-deposit boundary with dispersive
+      over/undershoots. ``bed_upwind`` = beta adds, in the bed only, the vertical diffusivity of a
+      first-order upwind scheme for that relative motion, D_up = beta |w_m| dz / 2 per cell
+      (w_m the nodes' vertical velocity, dz the cell's row height): zero where the mesh does not
+      move, conservative and the same for every species (sum c = 1 kept), first order in the
+      relative displacement (it smears a deposit boundary over ~sqrt(beta dz s) after the
+      nodes have moved a distance s past it).
 
     For q = q_1 (1 - x/W) the rise is uniform, hdot = q_1/W, Q_h = q and psi is eq. (E.1)'s stream
     function in the lab frame: relative to the mesh the layer velocity is eq. (4.4).
@@ -578,18 +587,20 @@ class WedgeKinematics:
         k: velocity profile constant.
         diffusivity: D in the layer (mm^2/s).
         bed_diffusivity: D in the bed (mm^2/s; default 0, the static deposit).
+        bed_upwind: beta of the bed's upwind diffusivity D_up (0: none; 1: first-order upwind).
     """
 
     diffusion = "normal"
 
     def __init__(self, flux, geometry, *, k: float = HEAP_K_DEFAULT, diffusivity: float,
-                 bed_diffusivity: float = 0.0) -> None:
+                 bed_diffusivity: float = 0.0, bed_upwind: float = 0.0) -> None:
         self.flux = flux
         self.geometry = geometry
         self.k = float(k)
         self.D = require_positive("heap.D", diffusivity, units="mm^2/s")
         self.D_bed = require_range("wedge.bed_diffusion", bed_diffusivity, 0.0, None,
                                    units="mm^2/s")
+        self.bed_upwind = require_range("wedge.bed_upwind", bed_upwind, 0.0, None)
         self._mesh = None
         self.x = geometry.x_columns
         self.dx = geometry.W / geometry.nx
@@ -648,6 +659,7 @@ class WedgeKinematics:
         chi = self.layer_indicator.x.array
         D.x.array[:] = self.D * chi + self.D_bed * (1.0 - chi)
         self.diffusivity = D
+        self._bed_cells(domain, D.function_space)
         self.normal = ufl.as_vector((0.0, 1.0))
         X = ufl.SpatialCoordinate(domain.mesh)
         k, delta = self.k, self.geometry.delta
@@ -662,11 +674,35 @@ class WedgeKinematics:
         x1 = V1.tabulate_dof_coordinates()[:, 0]
         self._col1 = np.rint(x1 / self.dx).astype(np.int64)
 
+    def _bed_cells(self, domain, Q) -> None:
+        """Columns and band fractions of the vertices of every local bed cell (for D_up)."""
+        bed = domain.cells("bed")
+        vertices = domain.mesh.geometry.dofmaps[0][bed]
+        self._bed_q = Q.dofmap.list[bed, 0]
+        self._bed_column = self._nodes.column[vertices]
+        self._bed_fraction = self._nodes.fraction[vertices]
+
+    def upwind_diffusivity(self, t: float, h: np.ndarray) -> np.ndarray:
+        """D_up = beta |w_m| dz / 2 of the local bed cells at time t for surface heights h.
+
+        A bed node at band fraction f moves with w_m = f dh/dt of its column (the band stretches
+        linearly, :meth:`femseg.meshes.wedge.WedgeGeometry.positions`); dz = (f_max - f_min) times
+        the band thickness h - delta - z_bottom, averaged over the cell's columns.
+        """
+        g = self.geometry
+        rate = np.abs(self.rise_rate(t))[self._bed_column]
+        speed = (self._bed_fraction * rate).mean(axis=1)
+        thickness = (h - g.delta - g.z_bottom)[self._bed_column].mean(axis=1)
+        dz = (self._bed_fraction.max(axis=1) - self._bed_fraction.min(axis=1)) * thickness
+        return 0.5 * self.bed_upwind * speed * dz
+
     def update(self, t: float, domain) -> None:
-        """Set psi, Q_h and h_h for time t on the domain's current geometry."""
+        """Set psi, Q_h, h_h (and the bed's D_up) for time t on the domain's current geometry."""
         if domain.mesh is not self._mesh:
             self._build(domain)
         h = self.surface(domain)
+        if self.bed_upwind > 0.0:
+            self.diffusivity.x.array[self._bed_q] = self.D_bed + self.upwind_diffusivity(t, h)
         xz = self.flow.dof_coordinates()
         psi = np.zeros(xz.shape[0])
         d = self._layer_dofs

@@ -105,7 +105,7 @@ from petsc4py import PETSc
 
 from femseg import groups
 from femseg.config import (
-    OUTPUTS, Field, Params, Section, key_path, register_schema, validate,
+    OUTPUTS, Field, Params, Section, defaulted_keys, key_path, register_schema, validate,
 )
 from femseg.domain import Domain, rectangle_domain
 from femseg.errors import FemsegError
@@ -226,7 +226,9 @@ SCHEMA = Section(
         Field("times", list[float], default=[0.0, 2.0, 4.0], units="s", lo=0.0,
               doc="output times (the last one ends the run)"),
         Field("nx", int, default=138, lo=4, hi=20000, doc="columns along the heap"),
-        Field("n_layer", int, default=12, lo=2, hi=1000, doc="cells across the layer"),
+        Field("n_layer", int, default=48, lo=2, hi=1000,
+              doc="cells across the layer (fig. 4.6: 24 rows leave an undershoot of 5e-3 in the "
+                  "surface boundary layer at q2, 48 stay within 1e-4)"),
         Field("n_bed", int, default=40, lo=1, hi=1000,
               doc="cells across the bed band (the deposit drifts through them relative to the "
                   "moving nodes: keep them fine)"),
@@ -235,11 +237,19 @@ SCHEMA = Section(
         Field("bed_diffusion", float, default=0.0, lo=0.0, hi=1.0,
               doc="diffusivity in the bed band as a fraction of the layer's D (a numerical "
                   "regularisation of the static deposit's relative motion; 0: none)"),
+        Field("bed_upwind", float, default=1.0, lo=0.0, hi=10.0,
+              doc="vertical upwind diffusivity beta |w_m| dz / 2 in the bed band for the deposit's "
+                  "motion relative to the stretching band (0: none; 1: first-order upwind; see "
+                  "femseg.kinematics.modulated.WedgeKinematics)"),
         Field("bed_ratio", float, default=1.0, lo=1.0, hi=2.0,
               doc="growth of the bed-band rows away from the layer bottom (1: uniform)"),
         Field("bed_depth", float, default=4.0, lo=0.0, lo_open=True,
               doc="bed band below the layer, in delta (must hold what a negative wedge erodes)"),
         Field("dt", float, default=0.005, units="s", lo=0.0, lo_open=True, doc="time step"),
+        Field("scheme", str, default="euler", choices=("euler", "cn"),
+              doc="backward Euler, or Crank-Nicolson on the midpoint configuration (CN rings at "
+                  "the moving front: -0.02 at fig. 4.6's resolution; Euler's time error there is "
+                  "1e-2 against a spatial error of 1e-1)"),
         Field("alpha_1", float, default=25.0, units="deg", lo=0.0, hi=80.0, lo_open=True,
               doc="mean surface angle of the q1 heap (reported; with alpha_w it sets C)"),
         Field("alpha_w", float, required=False, units="deg", lo=0.0, hi=80.0, lo_open=True,
@@ -1873,6 +1883,19 @@ class WedgeRun:
     times: list[float]
 
 
+WEDGE_COUNTERPARTS = {"nx": "nx", "nz": "n_layer", "dt": "dt", "scheme": "scheme"}
+"""numerics keys of the layer models and the wedge keys that play their part."""
+
+
+def _refuse_layer_numerics(p: Params) -> None:
+    """A layer-model key given in a wedge run is an error naming the wedge key to use."""
+    defaulted = set(defaulted_keys(p))
+    for key, wedge_key in WEDGE_COUNTERPARTS.items():
+        if f"numerics.{key}" not in defaulted:
+            raise FemsegError(f"numerics.{key}", "is not read by the wedge model",
+                              f"wedge.{wedge_key}")
+
+
 def build_wedge_problem(p: Params, model: ModulatedModel, *, comm: MPI.Comm) -> WedgeRun:
     """Mesh, flux, kinematics, mesh motion and species system of the wedge (not yet stepped).
 
@@ -1889,8 +1912,7 @@ def build_wedge_problem(p: Params, model: ModulatedModel, *, comm: MPI.Comm) -> 
     t_end = times[-1]
     if t_end <= 0.0:
         raise FemsegError("wedge.times", "the run needs a positive output time", "> 0 s")
-    if nm.scheme not in ("euler", "cn"):
-        raise FemsegError("numerics.scheme", "the wedge assembles on the midpoint", "euler, cn")
+    _refuse_layer_numerics(p)
     flux = PropagatingFlux(feed=ConstantFeed(q=ws.q2), W=model.W, A=ws.A, C=ws.C,
                            n_cells=p.front.n_cells, t_end=t_end, q_initial=ws.q1)
     geometry = WedgeGeometry(W=model.W, delta=ws.delta, bed=w.bed_depth * ws.delta, nx=w.nx,
@@ -1899,9 +1921,9 @@ def build_wedge_problem(p: Params, model: ModulatedModel, *, comm: MPI.Comm) -> 
                              bed_ratio=w.bed_ratio)
     domain = build_wedge_mesh(geometry, comm=comm)
     kin = WedgeKinematics(flux.flux, geometry, k=model.k, diffusivity=ws.D,
-                          bed_diffusivity=w.bed_diffusion * ws.D)
+                          bed_diffusivity=w.bed_diffusion * ws.D, bed_upwind=w.bed_upwind)
     S = model.S_ls * model.kappa  # mm, w_p = gamma_dot sum_j S_ij c_j (eq. 3.6)
-    scheme = nm.scheme
+    scheme = w.scheme
 
     def build_system(dom, ale):
         terms = TransportTerms(
@@ -1942,7 +1964,7 @@ def _run_wedge(p: Params, model: ModulatedModel, parts: WedgeRun, out: OutputDir
                                         parts.setup, parts.flux)
     times = parts.times
     t_end = times[-1]
-    scheme = nm.scheme
+    scheme = w.scheme
     domain = problem.domain
     system = problem.system
     state: dict[str, Any] = {"c_min": 1.0, "c_max": 0.0, "sum_drift": 0.0, "front": []}

@@ -9,7 +9,7 @@ Run (serial, or ``mpirun -n 2``; ``--parts`` picks a subset)::
   over bottom nodes and steps of |c_small - ref|, the reference interpolated to each run's
   nodes and times), the interpenetration length Delta x of the last cycle and the layer spacing
   Delta H (against mass conservation, exact for every resolution: a check, not an error).
-* ``wedge``: fig. 4.6 (q 35 -> 65 cm^2/s) to t = 4 s at several (nx, n_layer, n_bed, dt);
+* ``wedge``: fig. 4.6 (q 35 -> 65 cm^2/s) to t = 4 s at several (nx, n_layer, n_bed, dt, scheme);
   reference: the finest run. Errors: c_small over layer and bed at t = 4 s (max and RMS over the
   coarse run's nodes, the reference evaluated there by linear interpolation on its own mesh),
   and the surface h(x, 4 s).
@@ -31,6 +31,7 @@ from mpi4py import MPI
 from scipy.interpolate import LinearNDInterpolator
 
 from femseg.config import validate
+from femseg.errors import RunFailed
 from femseg.output import OutputDir
 from femseg.scenes import modulated_heap as mh
 
@@ -38,15 +39,20 @@ FIG42 = [{"name": "fast", "Lambda": 0.65, "Pe": 28.0, "tau": 2.0, "q": 2360.0, "
          {"name": "slow", "Lambda": 3.71, "Pe": 5.9, "tau": 1.6, "q": 200.0, "t": 20.0}]
 FIG42_RUNS = [(40, 20, 0.05), (60, 30, 0.03), (80, 40, 0.02), (120, 60, 0.0125),
               (160, 80, 0.01)]  # the last is the reference
-WEDGE_RUNS = [(46, 12, 20, 0.02), (69, 16, 30, 0.01), (92, 20, 30, 0.0075),
-              (138, 24, 40, 0.005)]  # the last (the demo's resolution) is the reference
+WEDGE_RUNS = [(46, 16, 20, 0.02, "euler"), (69, 24, 30, 0.01, "euler"),
+              (92, 32, 30, 0.0075, "euler"), (138, 48, 40, 0.005, "euler"),
+              (138, 48, 40, 0.005, "cn"), (138, 24, 40, 0.005, "euler"),
+              (276, 48, 80, 0.0025, "euler")]  # the demo's is the 4th; the last the reference
 NO_FILES = {"fields": False, "figures": False, "profiles": True}
 
 
 def _run(raw: dict, root: Path, name: str) -> tuple[dict, Path]:
     comm = MPI.COMM_WORLD
     out = OutputDir.create(root / name, overwrite=True, comm=comm)
-    summary = mh.run(validate(raw, mh.SCHEMA), out, comm=comm, quiet=True)
+    try:
+        summary = mh.run(validate(raw, mh.SCHEMA), out, comm=comm, quiet=True)
+    except RunFailed:  # a failed check keeps its summary and outputs: measured all the same
+        summary = json.loads((out.path / "summary.json").read_text())
     return summary, out.path
 
 
@@ -84,14 +90,14 @@ def fig42(root: Path) -> list[dict]:
 
 def wedge(root: Path) -> list[dict]:
     runs = {}
-    for nx, nl, nb, dt in WEDGE_RUNS:
+    for nx, nl, nb, dt, scheme in WEDGE_RUNS:
         raw = {"phase": [{"q": 3500.0, "t": 1.0}], "run": {"model": "wedge"},
                "wedge": {"q1": 3500.0, "q2": 6500.0, "times": [0.0, 4.0], "nx": nx,
-                         "n_layer": nl, "n_bed": nb, "dt": dt},
-               "numerics": {"bounds_tol": 0.5}, "outputs": NO_FILES}
-        summary, path = _run(raw, root, f"wedge_{nx}_{nl}_{nb}_dt{dt:g}")
+                         "n_layer": nl, "n_bed": nb, "dt": dt, "scheme": scheme},
+               "outputs": NO_FILES}
+        summary, path = _run(raw, root, f"wedge_{nx}_{nl}_{nb}_dt{dt:g}_{scheme}")
         data = np.loadtxt(path / "wedge" / "c_small_t4s.csv", delimiter=",", skiprows=1)
-        runs[(nx, nl, nb, dt)] = (summary, data)
+        runs[(nx, nl, nb, dt, scheme)] = (summary, data)
     ref_summary, ref_data = runs[WEDGE_RUNS[-1]]
     ref_c = LinearNDInterpolator(ref_data[:, :2], ref_data[:, 2])
     ref_h = np.array(ref_summary["snapshots"]["t4s"]["surface"])
@@ -105,6 +111,7 @@ def wedge(root: Path) -> list[dict]:
         h = np.array(summary["snapshots"]["t4s"]["surface"])
         xh = np.linspace(0.0, 690.0, h.size)
         rows.append({"nx": key[0], "n_layer": key[1], "n_bed": key[2], "dt": key[3],
+                     "scheme": key[4], "status": summary["status"],
                      "run_time_s": summary["run_time_s"], "c_max_err": float(err.max()),
                      "c_rms_err": float(np.sqrt(np.mean(err**2))),
                      "surface_max_err_mm": float(np.abs(h - np.interp(xh, ref_xh, ref_h)).max()),

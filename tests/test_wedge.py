@@ -277,3 +277,17 @@ def test_band_upwinding_removes_the_dispersive_excursions(scheme):
     without, with_up = _band_excursion(scheme, 0.0), _band_excursion(scheme, 1.0)
     assert without > 0.02
     assert with_up < 0.1 * without, (without, with_up)
+
+
+@pytest.mark.parametrize("key, wedge_key", [("dt", "wedge.dt"), ("scheme", "wedge.scheme"),
+                                            ("nz", "wedge.n_layer")])
+def test_layer_model_numerics_in_a_wedge_run_name_the_wedge_key(key, wedge_key):
+    from femseg.errors import FemsegError
+
+    value = {"dt": 0.01, "scheme": "cn", "nz": 30}[key]
+    raw = {"phase": [{"q": 3500.0, "t": 1.0}], "run": {"model": "wedge"},
+           "numerics": {key: value}, "outputs": NO_OUTPUTS}
+    p = validate(raw, mh.SCHEMA)
+    with pytest.raises(FemsegError, match=wedge_key) as err:
+        mh.build_wedge_problem(p, mh.build_model(p), comm=MPI.COMM_WORLD)
+    assert err.value.field == f"numerics.{key}"

@@ -74,15 +74,18 @@ normal to the mean slope, mm and s. :mod:`femseg.meshes.wedge` (layer rows grade
 band below), nodes moved vertically with the lumped rise rate of the flux model, the layer rigid
 under the surface; :class:`femseg.kinematics.modulated.WedgeKinematics` (P2 stream function, the
 surface an exact discrete streamline relative to the mesh); conservative ALE
-(:class:`femseg.problem.MovingProblem`), Crank-Nicolson on the midpoint configuration, SUPG
-with the *transient* tau (with the steady tau, h/(2|a|) >> dt where the relative velocity is
-slow, at and below the layer bottom, and CN blew up within ten steps); segregation and normal
-diffusion in the layer only. Start: the steady q1 heap from the heap scene's x~-march (layer),
-its deposit (bed). The feed is booked in the volume ledger with its composition c_in. Known
-limitation: the bed is static while its nodes move with the interface, so the deposit drifts
-through the band's rows relative to the mesh (pure advection, no diffusion); CN carries a sharp
-deposit with dispersive over/undershoots (measured at fig. 4.6 resolution: -0.10 in the bed,
--0.006 in the layer; fig. 4.7 stays within 1e-3).
+(:class:`femseg.problem.MovingProblem`), backward Euler (``wedge.scheme``; Crank-Nicolson on
+the midpoint configuration on request), SUPG with the *transient* tau (with the steady tau,
+h/(2|a|) >> dt where the relative velocity is slow, at and below the layer bottom, and CN blew up
+within ten steps); segregation and normal diffusion in the layer only. Start: the steady q1 heap
+from the heap scene's x~-march (layer), its deposit (bed). The feed is booked in the volume ledger
+with its composition c_in. The bed is static while its nodes move with the interface, so the
+deposit moves through the band's rows relative to the mesh; the bed gets the vertical
+diffusivity of first-order upwinding for that motion (``wedge.bed_upwind``, see
+:class:`~femseg.kinematics.modulated.WedgeKinematics`). Measured at fig. 4.6's resolution
+(BENCHMARKS.md): without it the bed leaves [0, 1] by 0.10; CN rings at the moving front (-0.02 in
+the layer) where Euler stays bounded and differs from CN by 1e-2, a tenth of the spatial error;
+24 layer rows leave a 5e-3 undershoot in the q2 surface boundary layer, 48 rows do not.
 """
 
 from __future__ import annotations

@@ -267,7 +267,9 @@ class TraceFeed:
             with open(path, newline="", encoding="utf-8") as fh:
                 rows = [r for r in csv.reader(fh) if r and not r[0].lstrip().startswith("#")]
         except OSError as err:
-            raise FemsegError("feed.trace", f"cannot read {str(path)!r}: {err.strerror}") from None
+            raise FemsegError("feed.trace", f"cannot read {str(path)!r}: {err.strerror}",
+                              "an existing CSV file with columns t (s), q (mm^2/s), its path "
+                              "relative to the working directory") from None
         try:
             data = np.array([[float(a), float(b)] for a, b, *_ in rows[1:]])
         except (ValueError, TypeError):

@@ -365,9 +365,7 @@ MODULATED_CASES = {
     "switching-preconditioner-unknown": Case(SWITCH, {"numerics.preconditioner": "amg"},
                                              allowed="lu"),
     "switching-snapshot-after-the-run": Case(
-        SWITCH, {"run.snapshots": [50.0]}, field="run.snapshots[0]", allowed="cycles",
-        xfail="femseg/scenes/modulated_heap.py:1383 drops run.snapshots beyond run.cycles "
-              "without a word (50 of a 10-cycle run: no snapshot written)"),
+        SWITCH, {"run.snapshots": [50.0]}, field="run.snapshots[0]", allowed="cycles"),
     "switching-phase-only-q": Case(SWITCH, {"phase": [{"q": 100.0}]}, field="phase[0].t",
                                    allowed="q and t"),
     "switching-phase-dimensionless-incomplete": Case(SWITCH, {"phase": [{"Lambda": 1.0,
@@ -381,9 +379,7 @@ MODULATED_CASES = {
     "propagating-t_end-negative": Case(TRACE, {"feed.t_end": -45.0}, allowed=POS,
                                        cwd_root=True),
     "propagating-trace-missing": Case(
-        TRACE, {"feed.trace": "demos/no_such_trace.csv"}, allowed="CSV", cwd_root=True,
-        xfail="femseg/kinematics/modulated.py:270 raises FemsegError('feed.trace', ...) without "
-              "the allowed text (an existing CSV file with columns t (s), q (mm^2/s))"),
+        TRACE, {"feed.trace": "demos/no_such_trace.csv"}, allowed="CSV", cwd_root=True),
     "propagating-front-cells-two": Case(TRACE, {"front.n_cells": 2}, allowed="[4, 20000]",
                                         cwd_root=True),
     "propagating-ramp-without-rates": Case(TRACE, {"feed": {"kind": "ramp", "t_end": 10.0}},

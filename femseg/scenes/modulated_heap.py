@@ -1386,15 +1386,22 @@ class _Setup:
     info: dict[str, Any]
 
 
+def _refuse_late_snapshots(snapshots: Sequence[float], last: float, allowed: str) -> None:
+    """A snapshot after the end of the run is bad input (it would never be written)."""
+    for i, s in enumerate(snapshots):
+        if s > last * (1.0 + 1e-12):
+            raise FemsegError(f"run.snapshots[{i}]", f"{s:g} cycles is after the end of the run",
+                              allowed)
+
+
 def _setup_switching(p: Params, model: ModulatedModel, comm: MPI.Comm) -> _Setup:
+    cycles = p.run.cycles
+    _refuse_late_snapshots(p.run.snapshots, cycles, f"<= run.cycles = {cycles} cycles")
     problem = LayerProblem(model, LayerNumerics.from_params(p.numerics), comm=comm)
     period = float(problem._cycle[-1])
-    cycles = p.run.cycles
     switches = problem.switch_times(cycles)[:-1]
     snapshots = []
     for s_ in p.run.snapshots:
-        if s_ > cycles:
-            continue
         t = period * s_
         near = [w for w in switches + [0.0, period * cycles] if abs(w - t) < 0.5 * p.numerics.dt]
         snapshots.append(near[0] if near else t)  # on a switch, not a tiny step after it
@@ -1405,6 +1412,9 @@ def _setup_switching(p: Params, model: ModulatedModel, comm: MPI.Comm) -> _Setup
 
 def _setup_propagating(p: Params, model: ModulatedModel, comm: MPI.Comm) -> _Setup:
     feed, q_init, t_end_phys = build_feed(p, model)
+    if isinstance(feed, CyclicFeed):
+        _refuse_late_snapshots(p.run.snapshots, t_end_phys / feed.period,
+                               f"<= {t_end_phys / feed.period:g} cycles (the end of the feed)")
     deltas = {ph.delta for ph in model.phases if ph.delta is not None}
     delta = p.heap.delta or (deltas.pop() if len(deltas) == 1 else 10.0 * model.d_bar)
     A, C = _front_parameters(p, model.L)

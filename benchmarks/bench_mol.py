@@ -47,12 +47,12 @@ import tomllib
 from pathlib import Path
 
 import numpy as np
-from scipy.interpolate import CubicSpline
 
-from bench_mol_solver import STATIONS, MolChute, mol_inputs
-
+# The MOL script (bench_mol_solver, imports scipy.integrate) and scipy.interpolate are imported
+# where they are used: the ``--single femseg`` process imports what a femseg user's script does.
 LEVELS = (1e-3, 1e-4, 1e-5)
 ROOT = Path(__file__).resolve().parents[1]
+STATIONS = (0.1, 0.3, 0.5, 0.7, 1.0)  # the MOL script's (checked in check_inputs)
 
 
 # -- measurement helpers ---------------------------------------------------------------------
@@ -70,6 +70,8 @@ def cpu(fn, repeat):
 
 def error_to(ref, z, c):
     """max |c - c_ref| over the stations, species and the method's own depths ``z``."""
+    from scipy.interpolate import CubicSpline
+
     splines = [CubicSpline(ref["z"], ref["c"][k]) for k in range(len(STATIONS))]
     return float(max(np.abs(c[k] - splines[k](z)).max() for k in range(len(STATIONS))))
 
@@ -109,6 +111,14 @@ def error_at(points, budget):
 # -- the chute cases ---------------------------------------------------------------------------
 
 def chute_case(name):
+    """femseg's case ``name``, its inputs checked against the MOL script's."""
+    case = femseg_case(name)
+    check_inputs(case)
+    return case
+
+
+def femseg_case(name):
+    """The chute case ``name`` (``"fig24"`` or ``"inverted"``) as a femseg user builds it."""
     from femseg.config import validate
     from femseg.scenes import chute
 
@@ -117,7 +127,6 @@ def chute_case(name):
         "inlet": {"kind": "inverted"}, "profile": {"kind": "linear"}}
     case = chute.make_case(validate(raw, chute.SCHEMA))
     case.name = name
-    check_inputs(case)
     return case
 
 
@@ -140,6 +149,8 @@ def femseg_system(case, n):
 def run_mol(case, n, tol):
     """One MOL solve: ``(cell centres, profiles at STATIONS, solve_ivp result)``; the inputs are
     the MOL script's own (checked against femseg's case in :func:`check_inputs`)."""
+    from bench_mol_solver import MolChute, mol_inputs
+
     u, gamma, kappa, peclet, inlet = mol_inputs(case.name)
     mol = MolChute(u, gamma, kappa, peclet, n)
     c, sol = mol.solve(mol.inlet(inlet), tol=tol)
@@ -147,9 +158,13 @@ def run_mol(case, n, tol):
 
 
 def check_inputs(case):
-    """The MOL script computes kappa, Pe, u~ and the inlet itself; they must be femseg's."""
-    u, gamma, kappa, peclet, inlet = mol_inputs(case.name)
+    """The MOL script computes kappa, Pe, u~, the inlet and its stations itself; they must be
+    femseg's and this script's."""
+    import bench_mol_solver
+
+    u, gamma, kappa, peclet, inlet = bench_mol_solver.mol_inputs(case.name)
     z = np.linspace(0.0, 1.0, 101)
+    assert bench_mol_solver.STATIONS == STATIONS
     assert np.allclose(kappa, case.kappa) and np.isclose(peclet, case.Pe)
     assert np.allclose(u(z), case.profile.streamwise(z))
     assert np.allclose(gamma(z[:-1]), case.profile.shear(z[:-1]))
@@ -193,7 +208,8 @@ def reference(case, n, tol, say):
 
 def whole_process(method, case_name, n, tol):
     """Wall seconds of a fresh Python that imports, builds and runs one solve (JIT cache warm):
-    the MOL script imports SciPy only (``bench_mol_solver.py``), femseg's imports femseg."""
+    the MOL script imports SciPy only (``bench_mol_solver.py``), femseg's imports femseg (and
+    neither the MOL script nor scipy.interpolate: :func:`single`)."""
     script = "bench_mol_solver.py" if method == "mol" else "bench_mol.py"
     cmd = [sys.executable, str(Path(__file__).resolve().parent / script), "--single", method,
            case_name, str(n), str(tol)]
@@ -204,7 +220,7 @@ def whole_process(method, case_name, n, tol):
 
 def single(case_name, n, tol):
     """What a femseg user's script does once (the whole-process measurement)."""
-    run_femseg(chute_case(case_name), n, tol)
+    run_femseg(femseg_case(case_name), n, tol)
 
 
 def fig24(args, say):

@@ -33,7 +33,6 @@ from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
-import gmsh
 import numpy as np
 import ufl
 from dolfinx import fem, graph
@@ -234,6 +233,8 @@ def rectangle_domain(comm: MPI.Comm, corners: Sequence[Sequence[float]], n: Sequ
 
 # -- gmsh ----------------------------------------------------------------------------------------
 def _physical_names() -> dict[int, dict[str, int]]:
+    import gmsh
+
     names: dict[int, dict[str, int]] = {}
     for dim, tag in gmsh.model.getPhysicalGroups():
         name = gmsh.model.getPhysicalName(dim, tag) or f"tag_{tag}"
@@ -281,6 +282,8 @@ def gmsh_domain(build: Callable[[], None], *, comm: MPI.Comm, gdim: int = 2,
     Raises:
         FemsegError: ``mesh`` on every rank, if the builder failed on rank 0.
     """
+    import gmsh  # imported on use: scenes on DOLFINx's own meshes never load it
+
     message = None
     started = False
     saved: dict[str, float] = {}

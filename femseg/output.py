@@ -44,14 +44,16 @@ import uuid
 from collections.abc import Iterable, Mapping, Sequence
 from datetime import UTC, datetime
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-from matplotlib.figure import Figure
 from mpi4py import MPI
 
 from dolfinx import fem, io as dio
 from femseg.errors import FemsegError
+
+if TYPE_CHECKING:  # matplotlib is imported when a figure is made (0.3-0.4 s of start-up)
+    from matplotlib.figure import Figure
 
 __all__ = [
     "FieldWriter",
@@ -629,6 +631,8 @@ def rgb_composite(
 
 def new_figure(**kwargs: Any) -> Figure:
     """A matplotlib figure outside pyplot (no GUI backend, nothing to leak); see ``Figure``."""
+    from matplotlib.figure import Figure
+
     return Figure(layout="constrained", **kwargs)
 
 

@@ -29,6 +29,7 @@ import dolfinx_solver  # noqa: F401  (must precede dolfinx)
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 import ufl
@@ -44,9 +45,11 @@ from femseg.forms.transport import (
     declared_normal_velocity,
     species_step_form,
 )
-from femseg.linear import LinearSolver
 from femseg.release import release_when_dropped
-from femseg.segregation_operator import PrecomputedStep
+
+if TYPE_CHECKING:  # imported where used: they load dolfinx.fem.petsc, which the march never needs
+    from femseg.linear import LinearSolver
+    from femseg.segregation_operator import PrecomputedStep
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -208,6 +211,8 @@ class SpeciesSystem:
 
     # -- assembly -------------------------------------------------------------------------------
     def _solver(self, scheme: str) -> LinearSolver:
+        from femseg.linear import LinearSolver
+
         if scheme not in self._solvers:
             forms = species_step_form(
                 self.V, self.terms, self.data, scheme=scheme, dt=self.dt,
@@ -230,6 +235,8 @@ class SpeciesSystem:
         """Precomputed operators of ``scheme`` (built, or rebuilt after a dt change, on demand)."""
         if not self._precompute:
             return None
+        from femseg.segregation_operator import PrecomputedStep
+
         solver = self._solver(scheme)
         if scheme not in self._precomputed:
             self._precomputed[scheme] = PrecomputedStep(*self._forms[scheme], self.data, self.dt)

@@ -70,7 +70,6 @@ from typing import Any
 import numpy as np
 from dolfinx import fem, mesh
 from mpi4py import MPI
-from scipy.interpolate import PchipInterpolator
 
 from femseg import groups
 from femseg.config import OUTPUTS, TABLE, Field, Params, Section, register_schema, validate
@@ -330,6 +329,8 @@ def _grids(model: HeapModel, x: np.ndarray, c: np.ndarray, x_grid: np.ndarray):
     """Mean a~ and the field species on the structured grid (z, x) from profiles ``c[x, z, i]``
     (PCHIP in x between the recorded stations of a march)."""
     if not np.array_equal(x, x_grid):
+        from scipy.interpolate import PchipInterpolator  # a heavy import, needed only here
+
         c = PchipInterpolator(x, c, axis=0)(x_grid)
     mean = np.moveaxis(c @ model.a, 0, 1)
     return mean, np.moveaxis(c[..., list(_field_species(model.n))], 0, 1)

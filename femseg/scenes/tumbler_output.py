@@ -52,16 +52,18 @@ import dolfinx_solver  # noqa: F401  (must precede dolfinx)
 import math
 from collections.abc import Mapping, Sequence
 from fractions import Fraction
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import ufl
 from dolfinx import fem, geometry, la
-from matplotlib.figure import Figure
 from mpi4py import MPI
 
 from femseg.errors import FemsegError, require_choice, require_range
 from femseg.output import new_figure
+
+if TYPE_CHECKING:  # matplotlib is imported by new_figure, when a figure is made
+    from matplotlib.figure import Figure
 
 __all__ = ["STEADY_MEASURES", "SteadyState", "evaluate_at_points", "gather_nodal",
            "layer_bottom_on_line", "map_figure", "profile_figure", "property_label",

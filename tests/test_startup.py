@@ -13,8 +13,9 @@ import os
 import subprocess
 import sys
 
-# modules made lazy for the march: figures, PETSc solvers of the 2-D paths, gmsh meshes
-LAZY = ("matplotlib", "dolfinx.fem.petsc", "femseg.linear", "gmsh")
+# modules made lazy for the march: figures, PETSc solvers of the 2-D paths, gmsh meshes, and
+# scipy.interpolate (only the 2-D path's initial guess and the heap's output grids use it)
+LAZY = ("matplotlib", "dolfinx.fem.petsc", "femseg.linear", "gmsh", "scipy.interpolate")
 
 SCRIPT = f"""
 import dolfinx_solver

@@ -65,7 +65,6 @@ import scipy.sparse as sp
 import ufl
 from dolfinx import fem, mesh
 from mpi4py import MPI
-from scipy.interpolate import RegularGridInterpolator
 
 from femseg.errors import FemsegError, require_choice, require_int, require_positive
 from femseg.forms.transport import SpeciesData, TransportTerms, species_step_form
@@ -972,6 +971,8 @@ def _initial_guess(guess, xyz, c_in, inlet, z_bot, z_top) -> np.ndarray:
         if guess.c.shape[0] < 2:
             raise FemsegError("guess", "the marching solution has fewer than two stations",
                               "a LayerSolution recorded at every step")
+        from scipy.interpolate import RegularGridInterpolator  # a heavy import, needed only here
+
         pts = np.column_stack([np.clip(xyz[:, 0], guess.x[0], guess.x[-1]),
                                np.clip(xyz[:, 1], guess.z[0], guess.z[-1])])
         return np.column_stack([

@@ -21,13 +21,15 @@ Cases (one run measures all of them and prints the tables in BENCHMARKS.md's for
   measured for both at error ~1e-4.
 * ``inverted``: the inverted inlet (eq. 2.21) at Pe = 1000, linear profile, sizes 1, 2, 3 mm:
   error at equal solve time, and femseg's bounds.
+* ``whole``: only the fig. 2.4 whole-process line, at the settings of the full run's fronts
+  nearest error 1e-4 (:data:`WHOLE`), the two processes alternated ``--repeat`` times (median).
 * ``heap``: the 50-species heap march of ``make demo`` (demos/heap_lognormal.toml: CN, 200 cells,
   dx = 0.005) against the adaptive march at the same error (the fig. 3.3 curve and fig. 3.4 pdfs
   of :mod:`benchmarks.bench_heap`, against a fine reference).
 
 Run::
 
-    .venv/bin/python benchmarks/bench_mol.py [--quick] [--cases fig24 inverted heap]
+    .venv/bin/python benchmarks/bench_mol.py [--quick] [--cases fig24 inverted heap whole]
 
 Times are wall-clock seconds of one warm solve (forms compiled before timing), best of
 ``--repeat`` (default 3, 1 with ``--quick``).
@@ -53,6 +55,8 @@ import numpy as np
 LEVELS = (1e-3, 1e-4, 1e-5)
 ROOT = Path(__file__).resolve().parents[1]
 STATIONS = (0.1, 0.3, 0.5, 0.7, 1.0)  # the MOL script's (checked in check_inputs)
+# (cells, tol) nearest error 1e-4 on fig. 2.4's fronts (full run: errors 6.0e-5 and 7.9e-5)
+WHOLE = {"femseg": (200, 1e-4), "mol": (200, 3e-5)}
 
 
 # -- measurement helpers ---------------------------------------------------------------------
@@ -218,6 +222,22 @@ def whole_process(method, case_name, n, tol):
     return time.perf_counter() - t0
 
 
+def whole_line(settings, repeat, say, errors=None):
+    """Median whole-process wall of both methods at ``settings`` ({method: (cells, tol)}), the
+    processes alternated ``repeat`` times; prints every wall and the ratio of the medians."""
+    walls = {m: [] for m in settings}
+    for _ in range(repeat):
+        for m, (n, tol) in settings.items():
+            walls[m].append(whole_process(m, "fig24", n, tol))
+    med = {m: float(np.median(w)) for m, w in walls.items()}
+    for m, (n, tol) in settings.items():
+        err = f", err {errors[m]:.1e}" if errors else ""
+        say(f"  whole process {m} ({n}:{tol:g}{err}): median {med[m]:.2f} s of "
+            f"{' '.join(f'{w:.2f}' for w in walls[m])}")
+    say(f"whole process at error ~1e-4: femseg / MOL = {med['femseg'] / med['mol']:.2f} "
+        f"(medians of {repeat})")
+
+
 def single(case_name, n, tol):
     """What a femseg user's script does once (the whole-process measurement)."""
     run_femseg(femseg_case(case_name), n, tol)
@@ -241,11 +261,13 @@ def fig24(args, say):
     say("\n".join(table))
     # whole processes at the configurations closest to 1e-4 on each front
     best = {m: min(front(r), key=lambda p: abs(np.log(p[1] / 1e-4))) for m, r in rows.items()}
-    walls = {m: whole_process(m, "fig24", *map(float, p[2].split(":"))) for m, p in best.items()}
-    say(f"whole process at error ~1e-4: femseg {walls['femseg']:.2f} s "
-        f"({best['femseg'][2]}, err {best['femseg'][1]:.1e}), MOL {walls['mol']:.2f} s "
-        f"({best['mol'][2]}, err {best['mol'][1]:.1e}): ratio "
-        f"{walls['femseg'] / walls['mol']:.2f}")
+    settings = {m: (int(p[2].split(":")[0]), float(p[2].split(":")[1])) for m, p in best.items()}
+    whole_line(settings, max(args.repeat, 5), say, {m: p[1] for m, p in best.items()})
+
+
+def whole(args, say):
+    say("## fig. 2.4 whole process (fresh Python: imports, JIT cache, one solve)")
+    whole_line(WHOLE, args.repeat, say)
 
 
 def inverted(args, say):
@@ -319,7 +341,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="fewer settings, coarser references")
     parser.add_argument("--cases", nargs="+", default=["fig24", "inverted", "heap"],
-                        choices=("fig24", "inverted", "heap"))
+                        choices=("fig24", "inverted", "heap", "whole"))
     parser.add_argument("--repeat", type=int, default=None, help="timings: best of this many")
     parser.add_argument("--single", nargs=4, metavar=("METHOD", "CASE", "CELLS", "TOL"),
                         help=argparse.SUPPRESS)
@@ -334,7 +356,7 @@ def main() -> None:
         print(text, flush=True)
 
     for name in args.cases:
-        {"fig24": fig24, "inverted": inverted, "heap": heap}[name](args, say)
+        {"fig24": fig24, "inverted": inverted, "heap": heap, "whole": whole}[name](args, say)
 
 
 if __name__ == "__main__":

@@ -42,6 +42,7 @@ import femseg  # noqa: F401  (one BLAS thread per MPI rank; before NumPy)
 
 import argparse
 import itertools
+import os
 import subprocess
 import sys
 import time
@@ -210,7 +211,7 @@ def reference(case, n, tol, say):
     return {"z": z, "c": c}
 
 
-def whole_process(method, case_name, n, tol):
+def whole_process(method, case_name, n, tol, env=None):
     """Wall seconds of a fresh Python that imports, builds and runs one solve (JIT cache warm):
     the MOL script imports SciPy only (``bench_mol_solver.py``), femseg's imports femseg (and
     neither the MOL script nor scipy.interpolate: :func:`single`)."""
@@ -218,24 +219,37 @@ def whole_process(method, case_name, n, tol):
     cmd = [sys.executable, str(Path(__file__).resolve().parent / script), "--single", method,
            case_name, str(n), str(tol)]
     t0 = time.perf_counter()
-    subprocess.run(cmd, check=True, capture_output=True)
+    subprocess.run(cmd, check=True, capture_output=True, env=env)
     return time.perf_counter() - t0
+
+
+def bytecode_env():
+    """The environment with Python's bytecode cache on (in benchmarks/out/pycache), as in a
+    default Python: an inherited PYTHONDONTWRITEBYTECODE makes every module without a shipped
+    .pyc (femseg's own, an editable install) compile from source in every process."""
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONDONTWRITEBYTECODE"}
+    env["PYTHONPYCACHEPREFIX"] = str(ROOT / "benchmarks" / "out" / "pycache")
+    return env
 
 
 def whole_line(settings, repeat, say, errors=None):
     """Median whole-process wall of both methods at ``settings`` ({method: (cells, tol)}), the
-    processes alternated ``repeat`` times; prints every wall and the ratio of the medians."""
-    walls = {m: [] for m in settings}
-    for _ in range(repeat):
+    processes alternated ``repeat`` times, in the inherited environment and with the bytecode
+    cache on (one untimed run first); prints every wall and the ratio of the medians."""
+    for label, env in (("inherited environment", None), ("bytecode cache on", bytecode_env())):
         for m, (n, tol) in settings.items():
-            walls[m].append(whole_process(m, "fig24", n, tol))
-    med = {m: float(np.median(w)) for m, w in walls.items()}
-    for m, (n, tol) in settings.items():
-        err = f", err {errors[m]:.1e}" if errors else ""
-        say(f"  whole process {m} ({n}:{tol:g}{err}): median {med[m]:.2f} s of "
-            f"{' '.join(f'{w:.2f}' for w in walls[m])}")
-    say(f"whole process at error ~1e-4: femseg / MOL = {med['femseg'] / med['mol']:.2f} "
-        f"(medians of {repeat})")
+            whole_process(m, "fig24", n, tol, env)  # warm-up: JIT and bytecode caches
+        walls = {m: [] for m in settings}
+        for _ in range(repeat):
+            for m, (n, tol) in settings.items():
+                walls[m].append(whole_process(m, "fig24", n, tol, env))
+        med = {m: float(np.median(w)) for m, w in walls.items()}
+        for m, (n, tol) in settings.items():
+            err = f", err {errors[m]:.1e}" if errors else ""
+            say(f"  {label}: whole process {m} ({n}:{tol:g}{err}): median {med[m]:.2f} s of "
+                f"{' '.join(f'{w:.2f}' for w in walls[m])}")
+        say(f"whole process at error ~1e-4, {label}: femseg / MOL = "
+            f"{med['femseg'] / med['mol']:.2f} (medians of {repeat})")
 
 
 def single(case_name, n, tol):

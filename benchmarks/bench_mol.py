@@ -21,13 +21,15 @@ Cases (one run measures all of them and prints the tables in BENCHMARKS.md's for
   measured for both at error ~1e-4.
 * ``inverted``: the inverted inlet (eq. 2.21) at Pe = 1000, linear profile, sizes 1, 2, 3 mm:
   error at equal solve time, and femseg's bounds.
+* ``whole``: only the fig. 2.4 whole-process line, at the settings of the full run's fronts
+  nearest error 1e-4 (:data:`WHOLE`), the two processes alternated ``--repeat`` times (median).
 * ``heap``: the 50-species heap march of ``make demo`` (demos/heap_lognormal.toml: CN, 200 cells,
   dx = 0.005) against the adaptive march at the same error (the fig. 3.3 curve and fig. 3.4 pdfs
   of :mod:`benchmarks.bench_heap`, against a fine reference).
 
 Run::
 
-    .venv/bin/python benchmarks/bench_mol.py [--quick] [--cases fig24 inverted heap]
+    .venv/bin/python benchmarks/bench_mol.py [--quick] [--cases fig24 inverted heap whole]
 
 Times are wall-clock seconds of one warm solve (forms compiled before timing), best of
 ``--repeat`` (default 3, 1 with ``--quick``).
@@ -40,6 +42,7 @@ import femseg  # noqa: F401  (one BLAS thread per MPI rank; before NumPy)
 
 import argparse
 import itertools
+import os
 import subprocess
 import sys
 import time
@@ -47,12 +50,14 @@ import tomllib
 from pathlib import Path
 
 import numpy as np
-from scipy.interpolate import CubicSpline
 
-from bench_mol_solver import STATIONS, MolChute, mol_inputs
-
+# The MOL script (bench_mol_solver, imports scipy.integrate) and scipy.interpolate are imported
+# where they are used: the ``--single femseg`` process imports what a femseg user's script does.
 LEVELS = (1e-3, 1e-4, 1e-5)
 ROOT = Path(__file__).resolve().parents[1]
+STATIONS = (0.1, 0.3, 0.5, 0.7, 1.0)  # the MOL script's (checked in check_inputs)
+# (cells, tol) nearest error 1e-4 on fig. 2.4's fronts (full run: errors 6.0e-5 and 7.9e-5)
+WHOLE = {"femseg": (200, 1e-4), "mol": (200, 3e-5)}
 
 
 # -- measurement helpers ---------------------------------------------------------------------
@@ -70,6 +75,8 @@ def cpu(fn, repeat):
 
 def error_to(ref, z, c):
     """max |c - c_ref| over the stations, species and the method's own depths ``z``."""
+    from scipy.interpolate import CubicSpline
+
     splines = [CubicSpline(ref["z"], ref["c"][k]) for k in range(len(STATIONS))]
     return float(max(np.abs(c[k] - splines[k](z)).max() for k in range(len(STATIONS))))
 
@@ -109,6 +116,14 @@ def error_at(points, budget):
 # -- the chute cases ---------------------------------------------------------------------------
 
 def chute_case(name):
+    """femseg's case ``name``, its inputs checked against the MOL script's."""
+    case = femseg_case(name)
+    check_inputs(case)
+    return case
+
+
+def femseg_case(name):
+    """The chute case ``name`` (``"fig24"`` or ``"inverted"``) as a femseg user builds it."""
     from femseg.config import validate
     from femseg.scenes import chute
 
@@ -117,7 +132,6 @@ def chute_case(name):
         "inlet": {"kind": "inverted"}, "profile": {"kind": "linear"}}
     case = chute.make_case(validate(raw, chute.SCHEMA))
     case.name = name
-    check_inputs(case)
     return case
 
 
@@ -140,6 +154,8 @@ def femseg_system(case, n):
 def run_mol(case, n, tol):
     """One MOL solve: ``(cell centres, profiles at STATIONS, solve_ivp result)``; the inputs are
     the MOL script's own (checked against femseg's case in :func:`check_inputs`)."""
+    from bench_mol_solver import MolChute, mol_inputs
+
     u, gamma, kappa, peclet, inlet = mol_inputs(case.name)
     mol = MolChute(u, gamma, kappa, peclet, n)
     c, sol = mol.solve(mol.inlet(inlet), tol=tol)
@@ -147,9 +163,13 @@ def run_mol(case, n, tol):
 
 
 def check_inputs(case):
-    """The MOL script computes kappa, Pe, u~ and the inlet itself; they must be femseg's."""
-    u, gamma, kappa, peclet, inlet = mol_inputs(case.name)
+    """The MOL script computes kappa, Pe, u~, the inlet and its stations itself; they must be
+    femseg's and this script's."""
+    import bench_mol_solver
+
+    u, gamma, kappa, peclet, inlet = bench_mol_solver.mol_inputs(case.name)
     z = np.linspace(0.0, 1.0, 101)
+    assert bench_mol_solver.STATIONS == STATIONS
     assert np.allclose(kappa, case.kappa) and np.isclose(peclet, case.Pe)
     assert np.allclose(u(z), case.profile.streamwise(z))
     assert np.allclose(gamma(z[:-1]), case.profile.shear(z[:-1]))
@@ -191,20 +211,50 @@ def reference(case, n, tol, say):
     return {"z": z, "c": c}
 
 
-def whole_process(method, case_name, n, tol):
+def whole_process(method, case_name, n, tol, env=None):
     """Wall seconds of a fresh Python that imports, builds and runs one solve (JIT cache warm):
-    the MOL script imports SciPy only (``bench_mol_solver.py``), femseg's imports femseg."""
+    the MOL script imports SciPy only (``bench_mol_solver.py``), femseg's imports femseg (and
+    neither the MOL script nor scipy.interpolate: :func:`single`)."""
     script = "bench_mol_solver.py" if method == "mol" else "bench_mol.py"
     cmd = [sys.executable, str(Path(__file__).resolve().parent / script), "--single", method,
            case_name, str(n), str(tol)]
     t0 = time.perf_counter()
-    subprocess.run(cmd, check=True, capture_output=True)
+    subprocess.run(cmd, check=True, capture_output=True, env=env)
     return time.perf_counter() - t0
+
+
+def bytecode_env():
+    """The environment with Python's bytecode cache on (in benchmarks/out/pycache), as in a
+    default Python: an inherited PYTHONDONTWRITEBYTECODE makes every module without a shipped
+    .pyc (femseg's own, an editable install) compile from source in every process."""
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONDONTWRITEBYTECODE"}
+    env["PYTHONPYCACHEPREFIX"] = str(ROOT / "benchmarks" / "out" / "pycache")
+    return env
+
+
+def whole_line(settings, repeat, say, errors=None):
+    """Median whole-process wall of both methods at ``settings`` ({method: (cells, tol)}), the
+    processes alternated ``repeat`` times, in the inherited environment and with the bytecode
+    cache on (one untimed run first); prints every wall and the ratio of the medians."""
+    for label, env in (("inherited environment", None), ("bytecode cache on", bytecode_env())):
+        for m, (n, tol) in settings.items():
+            whole_process(m, "fig24", n, tol, env)  # warm-up: JIT and bytecode caches
+        walls = {m: [] for m in settings}
+        for _ in range(repeat):
+            for m, (n, tol) in settings.items():
+                walls[m].append(whole_process(m, "fig24", n, tol, env))
+        med = {m: float(np.median(w)) for m, w in walls.items()}
+        for m, (n, tol) in settings.items():
+            err = f", err {errors[m]:.1e}" if errors else ""
+            say(f"  {label}: whole process {m} ({n}:{tol:g}{err}): median {med[m]:.2f} s of "
+                f"{' '.join(f'{w:.2f}' for w in walls[m])}")
+        say(f"whole process at error ~1e-4, {label}: femseg / MOL = "
+            f"{med['femseg'] / med['mol']:.2f} (medians of {repeat})")
 
 
 def single(case_name, n, tol):
     """What a femseg user's script does once (the whole-process measurement)."""
-    run_femseg(chute_case(case_name), n, tol)
+    run_femseg(femseg_case(case_name), n, tol)
 
 
 def fig24(args, say):
@@ -225,11 +275,13 @@ def fig24(args, say):
     say("\n".join(table))
     # whole processes at the configurations closest to 1e-4 on each front
     best = {m: min(front(r), key=lambda p: abs(np.log(p[1] / 1e-4))) for m, r in rows.items()}
-    walls = {m: whole_process(m, "fig24", *map(float, p[2].split(":"))) for m, p in best.items()}
-    say(f"whole process at error ~1e-4: femseg {walls['femseg']:.2f} s "
-        f"({best['femseg'][2]}, err {best['femseg'][1]:.1e}), MOL {walls['mol']:.2f} s "
-        f"({best['mol'][2]}, err {best['mol'][1]:.1e}): ratio "
-        f"{walls['femseg'] / walls['mol']:.2f}")
+    settings = {m: (int(p[2].split(":")[0]), float(p[2].split(":")[1])) for m, p in best.items()}
+    whole_line(settings, max(args.repeat, 5), say, {m: p[1] for m, p in best.items()})
+
+
+def whole(args, say):
+    say("## fig. 2.4 whole process (fresh Python: imports, JIT cache, one solve)")
+    whole_line(WHOLE, args.repeat, say)
 
 
 def inverted(args, say):
@@ -303,7 +355,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="fewer settings, coarser references")
     parser.add_argument("--cases", nargs="+", default=["fig24", "inverted", "heap"],
-                        choices=("fig24", "inverted", "heap"))
+                        choices=("fig24", "inverted", "heap", "whole"))
     parser.add_argument("--repeat", type=int, default=None, help="timings: best of this many")
     parser.add_argument("--single", nargs=4, metavar=("METHOD", "CASE", "CELLS", "TOL"),
                         help=argparse.SUPPRESS)
@@ -318,7 +370,7 @@ def main() -> None:
         print(text, flush=True)
 
     for name in args.cases:
-        {"fig24": fig24, "inverted": inverted, "heap": heap}[name](args, say)
+        {"fig24": fig24, "inverted": inverted, "heap": heap, "whole": whole}[name](args, say)
 
 
 if __name__ == "__main__":

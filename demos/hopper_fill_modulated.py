@@ -13,7 +13,11 @@ layers remix". This script makes it computable with the pieces of the hopper sce
 2. the discharge from the V of the fill's volume, as for ``demos/hopper_fill.py``;
 3. ``femseg sweep`` over the duty cycle (``demos/sweeps/hopper_fill_duty.toml``; duty 0 is the
    steady fill) with the spread of every discharge profile: max |a_d/a_t - 1| and the standard
-   deviation of a_d/a_t over V_d/V_t (``sweep.csv``, ``sweep.png``, ``sweep_profiles.png``).
+   deviation of a_d/a_t over V_d/V_t (``sweep.csv``; ``sweep.png``: every case's a_d/a_t and
+   the spread against the duty cycle). The table printed at the end gives each case's status
+   and c_min, the spread, and the layering of its filled state (``fill.stratification``: the
+   amplitude of the mean size along a vertical line through the heaps and its period in
+   height, against the q period/W of the feed).
 
 Run::
 
@@ -26,13 +30,16 @@ import dolfinx_solver  # noqa: F401  (must precede dolfinx)
 import femseg  # noqa: F401  (one BLAS thread per MPI rank; before NumPy)
 
 import argparse
+import json
 import os
+import sys
 import tomllib
 from pathlib import Path
 
 import numpy as np
 from mpi4py import MPI
 
+from femseg.errors import RunFailed
 from femseg.run import run_sweep_table
 
 HERE = Path(__file__).parent
@@ -47,27 +54,64 @@ CI_OVERRIDES = {
 }
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--out", default="runs/hopper_fill_modulated")
-    args = parser.parse_args()
+def sweep_table(*, ci: bool) -> dict:
+    """The sweep file's table, with :data:`CI_OVERRIDES` applied if ``ci``."""
     raw = tomllib.loads(SWEEP.read_text(encoding="utf-8"))
-    if os.environ.get("CI"):
+    if ci:
         for section, values in CI_OVERRIDES.items():
             if section == "sweep":
                 raw["sweep"] = dict(values)
             else:
                 raw.setdefault(section, {}).update(values)
-    target, summaries = run_sweep_table(raw, out=args.out, overwrite=True, quiet=True,
-                                        source=str(SWEEP))
+    return raw
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--out", default="runs/hopper_fill_modulated")
+    args = parser.parse_args()
+    raw = sweep_table(ci=bool(os.environ.get("CI")))
+    failure = None
+    try:
+        target, summaries = run_sweep_table(raw, out=args.out, overwrite=True, quiet=True,
+                                            source=str(SWEEP))
+    except RunFailed as err:  # a case failed its checks: print what there is, then say so
+        failure = err
+        target = Path(args.out)
+        summaries = [c["summary"] for c in json.loads(
+            (target / "summary.json").read_text(encoding="utf-8"))["cases"]]
+    else:
+        target = target.path
+    duties = raw["sweep"]["fill.modulation.duty"]
     if MPI.COMM_WORLD.rank == 0:
-        print("duty | max |a_d/a_t - 1| | std a_d/a_t | crossover V_d/V_t")
-        for duty, s in zip(raw["sweep"]["fill.modulation.duty"], summaries, strict=True):
-            sp = s["discharge"]["spread"]
-            print(f"{duty:4.2f} | {sp['max_deviation']:.4f} | {sp['std']:.4f} | "
-                  f"{s['discharge']['crossover']}")
-        print(f"figure: {target.path / 'sweep.png'}")
-        assert all(np.isfinite(s["discharge"]["spread"]["std"]) for s in summaries)
+        print("| duty | status (c_min) | max abs(a_d/a_t - 1) | std a_d/a_t | crossover V_d/V_t | "
+              "layering amplitude | period mm (feed's) | run s |")
+        print("|---|---|---|---|---|---|---|---|")
+        for duty, s in zip(duties, summaries, strict=True):
+            print(row(duty, s))
+        print(f"figure: {target / 'sweep.png'}")
+    if failure is not None:
+        bad = [f"duty {d:g} ({s.get('status')}, c_min {s['concentration']['min']:.2e})"
+               for d, s in zip(duties, summaries, strict=True) if s.get("status") != "complete"]
+        if MPI.COMM_WORLD.rank == 0:
+            print("FAILED: " + "; ".join(bad) + ": these cases left their checks, so their "
+                  "spread is not a result (see README, Known limitations)", file=sys.stderr)
+        sys.exit(3)
+    assert all(np.isfinite(s["discharge"]["spread"]["std"]) for s in summaries)
+
+
+def row(duty: float, s: dict) -> str:
+    """One case of the printed table (markdown)."""
+    sp, strat = s["discharge"]["spread"], s["fill"]["stratification"] or {}
+    period = strat.get("period_mm")
+    expected = strat.get("expected_period_mm")
+    layering = "-" if period is None else f"{period:.1f} ({expected:.1f})"
+    crossover = s["discharge"]["crossover"]
+    return (f"| {duty:4.2f} | {s['status']} ({s['concentration']['min']:.1e}) | "
+            f"{sp['max_deviation']:.4f} | {sp['std']:.4f} | "
+            f"{'-' if crossover is None else f'{crossover:.3f}'} | "
+            f"{strat.get('amplitude', float('nan')):.3f} | {layering} | "
+            f"{s.get('run_time_s', float('nan')):.0f} |")
 
 
 if __name__ == "__main__":

@@ -102,3 +102,74 @@ def test_bad_fill_inputs_name_the_field(section, values, field, mpi_tmp_path):
     out = OutputDir.create(mpi_tmp_path / "bad", comm=comm)
     with pytest.raises(FemsegError, match=f"^{field.replace('.', '[.]')}"):
         hopper.run(config, out, comm=comm, quiet=True)
+
+
+def _fill_only(config):
+    """The fill stage of a hopper scene file alone (no discharge)."""
+    from femseg.config import validate
+    from femseg.scenes.hopper_fill import compute_fill
+    from femseg.scenes.mixture_input import build_mixture
+
+    p = validate(config, hopper.SCHEMA)
+    model = hopper.build_model(p)
+    return compute_fill(p, geometry=model.geometry, mixture=build_mixture(p.mixture),
+                        segregation_mm=model.segregation * 1e3, d_bar_mm=model.d_bar * 1e3,
+                        comm=MPI.COMM_WORLD).report
+
+
+def test_modulated_fill_is_layered_with_the_feed_period_the_steady_fill_is_not():
+    """Along a vertical line through the heaps of the vertical section the steady fill deposits
+    one profile (constant mean size); a modulated feed alternates its phases' deposits with the
+    period q period/W in height (the surface rises at q/W). Both hold the fed volumes, which
+    fill the V exactly."""
+    tall = {"H": 200.0}  # a vertical section above the kink stage: 83 mm of the line
+    steady = _fill_only(fill_config(hopper=tall))
+    config = fill_config(hopper=tall)
+    config["fill"]["modulation"] = {"ratio": 6.0, "period": 0.5, "duty": 0.3}
+    modulated = _fill_only(config)
+    assert steady["stratification"]["amplitude"] < 1e-12  # measured 0
+    assert steady["stratification"]["period_mm"] is None
+    layers = modulated["stratification"]
+    assert layers["amplitude"] > 0.03  # measured 0.073 of the mean size
+    assert layers["expected_period_mm"] == pytest.approx(1600.0 * 0.5 / 120.0)
+    assert layers["period_mm"] == pytest.approx(layers["expected_period_mm"], rel=0.01)  # 2e-4
+    for f in (steady, modulated):
+        assert f["budget"]["worst"] < 1e-9  # every species' fed volume in the cells: ~1e-15
+        assert f["budget"]["area"] == pytest.approx(f["budget"]["area_exact"], rel=1e-12)
+        assert f["handover"]["v_area"] == pytest.approx(f["handover"]["v_area_exact"], rel=1e-9)
+    assert modulated["feed"]["mean_rate_mm2_s"] == pytest.approx(1600.0, rel=1e-12)
+
+
+def _demo_table():
+    """``demos/hopper_fill_modulated.py``'s sweep table at its CI size (the seed's hopper)."""
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "demos" / "hopper_fill_modulated.py"
+    spec = importlib.util.spec_from_file_location("hopper_fill_modulated", path)
+    demo = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(demo)
+    return demo.sweep_table(ci=True)
+
+
+def test_ci_size_modulated_fill_discharges_complete_within_bounds(mpi_tmp_path):
+    """The demo's modulated case at CI size (4 species, coarse meshes, 1 s of discharge): the
+    fill is layered with the feed period (100 mm), holds its fed volumes, and the discharge
+    ends complete within [-1e-3, 1 + 1e-3]."""
+    comm = MPI.COMM_WORLD
+    raw = _demo_table()
+    raw.pop("sweep")
+    raw.pop("scene")
+    raw["fill"]["modulation"]["duty"] = 0.5
+    raw["outputs"]["figures"] = False
+    out = OutputDir.create(mpi_tmp_path / "ci", comm=comm)
+    s = hopper.run(raw, out, comm=comm, quiet=True)
+    assert s["status"] == "complete"
+    assert -1e-3 <= s["concentration"]["min"] and s["concentration"]["max"] <= 1.0 + 1e-3
+    f = s["fill"]
+    assert f["budget"]["worst"] < 1e-9
+    layers = f["stratification"]
+    assert layers["expected_period_mm"] == pytest.approx(1600.0 * 25.0 / 400.0)
+    assert layers["period_mm"] == pytest.approx(layers["expected_period_mm"], rel=0.01)
+    assert layers["amplitude"] > 0.01
+    assert s["budget"]["worst"] < 1e-6

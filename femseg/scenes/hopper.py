@@ -1094,8 +1094,9 @@ def _fill_checks(srun: SceneRun, fill) -> None:
 def sweep_figure(out: OutputDir, cases: list[dict[str, Any]], summaries: list[dict[str, Any]], *,
                  comm: MPI.Comm) -> None:
     """A hopper sweep's discharge-profile spread (max |a_d/a_t - 1| and the standard deviation
-    of a_d/a_t over V_d/V_t) against the swept value: ``sweep.csv``, ``sweep.png`` and
-    ``sweep_profiles.png`` (every case's a_d/a_t)."""
+    of a_d/a_t over V_d/V_t) against the swept value: ``sweep.csv`` and ``sweep.png`` (left:
+    every case's a_d/a_t against V_d/V_t, a case that did not end complete marked so; right:
+    the spread against the swept value)."""
     keys = sorted({k for c in cases for k in c})
     rows, labels = [], []
     for c, s in zip(cases, summaries, strict=True):
@@ -1105,33 +1106,31 @@ def sweep_figure(out: OutputDir, cases: list[dict[str, Any]], summaries: list[di
                      else float("nan"), sp.get("max_deviation", float("nan")),
                      sp.get("std", float("nan")),
                      float("nan") if d.get("crossover") is None else d["crossover"]])
-        labels.append(", ".join(f"{k} = {c[k]}" for k in keys))
+        status = (s or {}).get("status")
+        labels.append(", ".join(f"{k} = {c[k]}" for k in keys)
+                      + ("" if status == "complete" else f" ({status})"))
     table = np.array(rows, dtype=float)
     if comm.rank == 0:
         lines = [",".join([keys[0] if keys else "case", "max_deviation", "std", "crossover"])]
         lines += [",".join(f"{v:.10g}" for v in row) for row in table]
         atomic_write_bytes(out.file("sweep.csv"), ("\n".join(lines) + "\n").encode())
     comm.barrier()
-    fig = new_figure(figsize=(5.0, 3.4))
+    fig = new_figure(figsize=(9.0, 3.6))
     if comm.rank == 0:
-        ax = fig.add_subplot()
-        x = table[:, 0] if np.all(np.isfinite(table[:, 0])) else np.arange(len(rows))
-        ax.plot(x, table[:, 1], "o-", label="max |a_d/a_t - 1|")
-        ax.plot(x, table[:, 2], "s-", label="std of a_d/a_t over V_d/V_t")
-        ax.set_xlabel(keys[0] if keys else "case")
-        ax.set_ylabel("discharge spread")
-        ax.set_ylim(bottom=0.0)
-        ax.legend(fontsize=7)
-    out.save_figure("sweep.png", fig)
-    fig = new_figure(figsize=(5.0, 3.4))
-    if comm.rank == 0:
-        ax = fig.add_subplot()
+        left, right = fig.subplots(1, 2)
         for label, s in zip(labels, summaries, strict=True):
             d = (s or {}).get("discharge") or {}
             if np.size(d.get("V_d_over_V_t", [])):
-                ax.plot(d["V_d_over_V_t"], d["a_d_over_a_t"], lw=0.9, label=label)
-        ax.axhline(1.0, color="k", lw=0.5)
-        ax.set_xlabel("V_d/V_t")
-        ax.set_ylabel("a_d/a_t")
-        ax.legend(fontsize=6)
-    out.save_figure("sweep_profiles.png", fig)
+                left.plot(d["V_d_over_V_t"], d["a_d_over_a_t"], lw=0.9, label=label)
+        left.axhline(1.0, color="k", lw=0.5)
+        left.set_xlabel("V_d/V_t")
+        left.set_ylabel("a_d/a_t")
+        left.legend(fontsize=6)
+        x = table[:, 0] if np.all(np.isfinite(table[:, 0])) else np.arange(len(rows))
+        right.plot(x, table[:, 1], "o-", label="max |a_d/a_t - 1|")
+        right.plot(x, table[:, 2], "s-", label="std of a_d/a_t over V_d/V_t")
+        right.set_xlabel(keys[0] if keys else "case")
+        right.set_ylabel("discharge spread")
+        right.set_ylim(bottom=0.0)
+        right.legend(fontsize=7)
+    out.save_figure("sweep.png", fig)

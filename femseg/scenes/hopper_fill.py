@@ -50,7 +50,7 @@ from femseg.remesh import lumped_volumes
 from femseg.scenes.mixture_input import scoped
 
 __all__ = ["APPROXIMATIONS", "FILL", "FillStage", "compute_fill", "fill_outputs", "handover",
-           "spread"]
+           "spread", "stratification"]
 
 MM = 1e-3
 
@@ -234,11 +234,53 @@ def compute_fill(p: Params, *, geometry, mixture: Mixture, segregation_mm: np.nd
         "handover": {"v_area": v_area, "v_area_exact": geometry.half_volume,
                      "v_state_volumes": v_state,
                      "change_vs_fed": (v_state - fed) / np.maximum(fed, 1e-300)},
+        "stratification": stratification(filled, values),
         "wall_time_s": time.perf_counter() - start,
         "cpu_s_heaps": float(sum(s["cpu_s"] for s in heaps.samples)),
     }
     return FillStage(filled=filled, heaps=heaps, feed=feed, values=values, report=report,
                      fed=fed, v_state=v_state)
+
+
+def stratification(filled: FilledHopper, values: np.ndarray, *, n: int = 2001,
+                   position: float = 0.5) -> dict[str, Any] | None:
+    """Layering of the filled state: the mean value along a vertical line through the heaps.
+
+    The line stands at the fraction ``position`` of the way from the wall to the feed zone,
+    over the heights whose stage lies in the vertical section (above the stage at which the
+    heap's wall end reaches the kink), up to the final fill surface. There every stage of a
+    steady fill deposits the same profile (module docstring of :mod:`femseg.filling`,
+    approximation 4), so the mean value along the line is constant; a modulated feed
+    alternates the phases' deposits with the period ``q period / W`` in height (the surface
+    rises at ``q/W`` there).
+
+    Returns:
+        ``None`` if the line is empty, else ``x_mm``, ``z_mm`` (its ends), ``amplitude``
+        (``(max - min)/mean`` of the mean value), ``period_mm`` (mean distance between every
+        second crossing of the line's mean value: one feed cycle; None without two crossings
+        or when ``amplitude < 1e-9``) and ``expected_period_mm`` (None for a steady feed).
+    """
+    g = filled.geometry
+    x = position * g.x_f
+    z_lo = g.hopper.H_c + x * g.tan_phi
+    z_hi = filled.z_end - (g.x_f - x) * g.tan_phi
+    if z_hi <= z_lo:
+        return None
+    z = np.linspace(z_lo, z_hi, n)
+    abar = filled.composition(np.column_stack([np.full(n, x), z])) @ values
+    mean = float(abar.mean())
+    amplitude = float((abar.max() - abar.min()) / mean)
+    period = None
+    if amplitude >= 1e-9:
+        side = abar > mean
+        cross = z[1:][side[1:] != side[:-1]]
+        if cross.size >= 3:
+            period = float(np.mean(cross[2:] - cross[:-2])) / MM
+    feed = filled.feed
+    return {"x_mm": x / MM, "z_mm": [z_lo / MM, z_hi / MM], "amplitude": amplitude,
+            "period_mm": period,
+            "expected_period_mm": None if feed.steady else
+            feed.mean_rate * feed.period / g.hopper.W / MM}
 
 
 def _heap_report(heaps: HeapDeposits, feed: FillFeed) -> list[dict[str, Any]]:

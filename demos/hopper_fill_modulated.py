@@ -48,7 +48,8 @@ SWEEP = HERE / "sweeps" / "hopper_fill_duty.toml"
 CI_OVERRIDES = {
     "mixture": {"d_alpha": 0.4},
     "fill": {"heights": 2, "n_z": 30, "dx": 0.05, "dz": "10 mm", "n_x": 40},
-    "numerics": {"h_layer": "5 mm", "h_bulk": "30 mm", "h_kinematics": "10 mm", "dt": "0.025 s"},
+    "numerics": {"h_layer": "5 mm", "h_bulk": "30 mm", "h_centre": "5 mm", "h_kinematics": "10 mm",
+                 "dt": "0.025 s"},
     "run": {"times": [0.0], "layer_times": [0.5], "t_end": "1 s"},
     "sweep": {"fill.modulation.duty": [0.0, 0.5]},
 }

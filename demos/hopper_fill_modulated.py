@@ -92,7 +92,7 @@ def main() -> None:
             print(row(duty, s))
         print(f"figure: {target / 'sweep.png'}")
     if failure is not None:
-        bad = [f"duty {d:g} ({s.get('status')}, c_min {s['concentration']['min']:.2e})"
+        bad = [f"duty {d:g} ({s.get('status')}, c_min {c_min(s)})"
                for d, s in zip(duties, summaries, strict=True) if s.get("status") != "complete"]
         if MPI.COMM_WORLD.rank == 0:
             print("FAILED: " + "; ".join(bad) + ": these cases left their checks, so their "
@@ -101,8 +101,16 @@ def main() -> None:
     assert all(np.isfinite(s["discharge"]["spread"]["std"]) for s in summaries)
 
 
+def c_min(s: dict) -> str:
+    """A case's smallest concentration, or "n/a" if it stopped before reporting one."""
+    value = (s.get("concentration") or {}).get("min")
+    return "n/a" if value is None else f"{value:.2e}"
+
+
 def row(duty: float, s: dict) -> str:
     """One case of the printed table (markdown)."""
+    if "discharge" not in s:  # the case stopped before its discharge ended
+        return f"| {duty:4.2f} | {s.get('status')}: {s.get('error', '')} | | | | | | |"
     sp, strat = s["discharge"]["spread"], s["fill"]["stratification"] or {}
     period = strat.get("period_mm")
     expected = strat.get("expected_period_mm")

@@ -16,6 +16,8 @@ two species segregate along z with diffusion. Checked:
 
 import dolfinx_solver  # noqa: F401  (must precede dolfinx)
 
+import dataclasses
+
 import gmsh
 import numpy as np
 import pytest
@@ -129,6 +131,25 @@ def test_ledger_closes_across_remeshes(scheme, restore_volume):
         assert defect < 1e-12
     else:
         assert 1e-9 < defect < 1e-2  # booked, not hidden: interpolation does change volumes
+
+
+def test_an_undershoot_clipped_by_the_volume_restoration_is_still_reported():
+    """The restoring transfer clips c < 0 (its fit is multiplicative): the field just before the
+    transfer is recorded, so a scene's bounds check sees what the step left (before the fix the
+    hopper's check read only the clipped field)."""
+    problem, _ = _problem("euler", True)
+    problem.remesh_policy = dataclasses.replace(problem.remesh_policy, needed=lambda d: True)
+    C = problem.system.C_old.copy()  # a region of c < 0 that one step does not remove
+    C[:, 0] = np.where(C[:, 0] < 0.4, C[:, 0] - 0.22, C[:, 0])
+    C[:, 1] = 1.0 - C[:, 0]
+    problem.system.set_state(C)
+    problem.start_ledger()
+    TimeStepper(problem, StepControl(scheme="euler", dt=DT)).run(DT)
+    lo_before, _ = problem.take_pre_transfer_bounds()
+    lo_after, _ = problem.system.bounds(problem.system.C_old)
+    assert lo_before < -0.005 and lo_after >= 0.0, (lo_before, lo_after)  # reported, clipped
+    assert problem.ledger.remeshes[0]["c_range_before"][0] == pytest.approx(lo_before)
+    assert problem.take_pre_transfer_bounds() is None  # taken once
 
 
 class _Kill(Exception):

@@ -8,7 +8,9 @@ Run (serial, or ``mpirun -n 2``; ``--parts`` picks a subset)::
   (nx, nz, dt); reference: the finest run. Errors: the deposit of the last cycle (max and RMS
   over bottom nodes and steps of |c_small - ref|, the reference interpolated to each run's
   nodes and times), the interpenetration length Delta x of the last cycle and the layer spacing
-  Delta H (against mass conservation, exact for every resolution: a check, not an error).
+  Delta H (against mass conservation, exact for every resolution: a check, not an error). Every
+  run keeps the strict bounds check [-1e-3, 1 + 1e-3]; a setting that leaves it ends "failed"
+  and its row says so (``status``), its errors still measured from the kept outputs.
 * ``wedge``: fig. 4.6 (q 35 -> 65 cm^2/s) to t = 4 s at several (nx, n_layer, n_bed, dt);
   reference: the finest run. Errors: c_small over layer and bed at t = 4 s (max and RMS over the
   coarse run's nodes, the reference evaluated there by linear interpolation on its own mesh),
@@ -31,13 +33,14 @@ from mpi4py import MPI
 from scipy.interpolate import LinearNDInterpolator
 
 from femseg.config import validate
+from femseg.errors import RunFailed
 from femseg.output import OutputDir
 from femseg.scenes import modulated_heap as mh
 
 FIG42 = [{"name": "fast", "Lambda": 0.65, "Pe": 28.0, "tau": 2.0, "q": 2360.0, "t": 5.0},
          {"name": "slow", "Lambda": 3.71, "Pe": 5.9, "tau": 1.6, "q": 200.0, "t": 20.0}]
-FIG42_RUNS = [(40, 20, 0.05), (60, 30, 0.03), (80, 40, 0.02), (120, 60, 0.0125),
-              (160, 80, 0.01)]  # the last is the reference
+FIG42_RUNS = [(40, 20, 0.05), (60, 30, 0.03), (80, 40, 0.02), (100, 40, 0.02), (120, 60, 0.0125),
+              (160, 80, 0.01)]  # the last is the reference; 100 x 40 the demo's
 WEDGE_RUNS = [(46, 12, 20, 0.02), (69, 16, 30, 0.01), (92, 20, 30, 0.0075),
               (138, 24, 40, 0.005)]  # the last (the demo's resolution) is the reference
 NO_FILES = {"fields": False, "figures": False, "profiles": True}
@@ -50,13 +53,24 @@ def _run(raw: dict, root: Path, name: str) -> tuple[dict, Path]:
     return summary, out.path
 
 
+def _run_checked(raw: dict, root: Path, name: str) -> tuple[dict, Path]:
+    """:func:`_run`, but a run that fails its checks gives its recorded (failed) summary."""
+    comm = MPI.COMM_WORLD
+    try:
+        return _run(raw, root, name)
+    except RunFailed:
+        comm.barrier()
+        path = root / name
+        return json.loads((path / "summary.json").read_text()), path
+
+
 def fig42(root: Path) -> list[dict]:
     rows = []
     runs = {}
     for nx, nz, dt in FIG42_RUNS:
         raw = {"phase": FIG42, "run": {"cycles": 10}, "outputs": NO_FILES,
-               "numerics": {"nx": nx, "nz": nz, "dt": dt, "bounds_tol": 0.05}}
-        summary, path = _run(raw, root, f"fig42_{nx}x{nz}_dt{dt:g}")
+               "numerics": {"nx": nx, "nz": nz, "dt": dt}}
+        summary, path = _run_checked(raw, root, f"fig42_{nx}x{nz}_dt{dt:g}")
         with np.load(path / "deposits.npz") as d:
             dep, rows_t, x = d["deposit"], d["rows"][:, 0], d["x"]
         runs[(nx, nz, dt)] = (summary, dep[:, :, 0] / dep.sum(axis=2), rows_t, x)
@@ -70,8 +84,8 @@ def fig42(root: Path) -> list[dict]:
         ref = np.array([np.interp(t[last], ref_t, on_x[:, j]) for j in range(x.size)]).T
         err = np.abs(c[last] - ref)
         pen, ref_pen = summary["interpenetration"], ref_summary["interpenetration"]
-        rows.append({"nx": key[0], "nz": key[1], "dt": key[2],
-                     "run_time_s": summary["run_time_s"],
+        rows.append({"nx": key[0], "nz": key[1], "dt": key[2], "status": summary["status"],
+                     "run_time_s": summary.get("run_time_s"),
                      "deposit_max_err": float(err.max()),
                      "deposit_rms_err": float(np.sqrt(np.mean(err**2))),
                      "delta_x_last": pen["delta_x_tilde"][-1],

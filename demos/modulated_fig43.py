@@ -14,7 +14,7 @@ So the printed pair is suspect (MOVING.md sec. 4). Readings run here, each for t
 * ``decimal`` (``--decimal``): Lambda_f = 2, Lambda_s = 6.7 (a lost factor 100). At Pe = 60 its
   slow phase has Lambda gamma~ Pe ~ 1200 (boundary layers ~1e-3 delta): from a mixed start both
   the Picard and the Newton step diverge at dt = 0.02 on 40 graded cells, so it is only run on
-  request (with ``--dt``, ``--nz`` to taste).
+  request (with ``--dt``, ``--nz``, ``--nx`` to taste).
 
 They are compared by what the seed describes, phase by phase:
 
@@ -27,13 +27,21 @@ Run (serial or ``mpirun -n 2``)::
     python demos/modulated_fig43.py [--out runs/modulated_fig43] [--cycles 4]
 
 Writes one scene run per case (``<out>/<reading>_tau<tau>/``), ``<out>/fig43.png`` (the
-stratified heaps, one row per reading) and ``<out>/fig43.json`` (the evidence table). With
-``CI`` set, one cycle on a coarse mesh.
+stratified heaps, one row per reading, with the colour key) and ``<out>/fig43.json`` (the
+evidence table with each case's status). With ``CI`` set, one cycle on a coarse mesh.
 
-Resolution: these groups are stiff (Lambda gamma~ Pe up to ~1200, boundary layers of ~1e-3
-delta); the default 64 x 96 graded mesh leaves undershoots of a few percent in the layer, so the
-runs accept concentrations in [-0.2, 1.2] (``numerics.bounds_tol``; every summary records the
-actual extremes). Direct (LU) solves, a mixed start, dt = 0.01.
+**Every case ends "failed" on its bounds check, and so does the script (exit status 3)**, after
+writing all its outputs. The phase with Lambda = 2, Pe = 60 (in both readings) has a sharp
+interior small/large boundary (Lambda gamma~ Pe ~ 240 at the layer's upper half: width ~4e-3
+delta) that runs obliquely through the layer; P1 on the structured mesh undershoots there by
+O(h_x), whatever the cells across the layer, the time step or the start: its steady layer alone
+reaches c = -0.066, -0.038, -0.022 at nx = 64, 128, 256 (nz = 96), -0.054 at 64 x 192; a
+triangulation with the other diagonal (-0.055), quadrilaterals (-0.050) and quadrilaterals with
+vertex (Gauss-Lobatto) quadrature (-0.043) do not remove it, and added streamwise diffusion of the
+upwind size h_x |u|/2 only halves it. Reaching [-1e-3, 1 + 1e-3] would take nx ~ 10^4 (hours per
+case), so the runs keep the strict check and fail; their deposits are the qualitative evidence of
+the table below, not a validated result. Direct (LU) solves, a mixed start, 64 x 96 graded cells,
+dt = 0.01 (about 4 min on 2 ranks for the six cases).
 """
 
 import dolfinx_solver  # noqa: F401  (must precede dolfinx)
@@ -48,6 +56,7 @@ import numpy as np
 from mpi4py import MPI
 
 from femseg.config import validate
+from femseg.errors import RunFailed
 from femseg.output import OutputDir, new_figure
 from femseg.scenes import modulated_heap as mh
 
@@ -55,7 +64,7 @@ READINGS = {"printed": (2.0, 0.067), "swapped": (0.067, 2.0), "decimal": (2.0, 6
 TAUS = (0.5, 1.0, 2.0)
 
 
-def case(reading: str, tau: float, cycles: int, ci: bool, *, nz: int = 96,
+def case(reading: str, tau: float, cycles: int, ci: bool, *, nx: int = 64, nz: int = 96,
          dt: float = 0.01) -> dict:
     lam_f, lam_s = READINGS[reading]
     return {
@@ -63,8 +72,8 @@ def case(reading: str, tau: float, cycles: int, ci: bool, *, nz: int = 96,
                   {"name": "slow", "Lambda": lam_s, "Pe": 60.0, "tau": tau}],
         "run": {"cycles": cycles, "initial": "mixed", "snapshots": [float(cycles)]},
         "analysis": {"skip_cycles": min(1, cycles - 1)},
-        "numerics": {"nx": 32 if ci else 64, "nz": 40 if ci else nz, "dt": 0.02 if ci else dt,
-                     "preconditioner": "lu", "bounds_tol": 0.5 if ci else 0.2},
+        "numerics": {"nx": 32 if ci else nx, "nz": 40 if ci else nz, "dt": 0.02 if ci else dt,
+                     "preconditioner": "lu"},
         "outputs": {"fields": False},
     }
 
@@ -87,7 +96,38 @@ def evidence(out: Path, summary: dict) -> dict:
     res["delta_x_mean"] = pen["mean_delta_x_tilde"]
     res["x_b_max"] = float(np.nanmax(pen["x_max"][1:] if len(pen["x_max"]) > 1 else pen["x_max"]))
     res["c_range"] = [summary["concentration"]["min"], summary["concentration"]["max"]]
+    res["status"] = summary["status"]
+    res["failed_checks"] = summary.get("failed_checks", [])
     return res
+
+
+def run_case(raw: dict, out: OutputDir, comm: MPI.Comm) -> dict:
+    """One scene run; a run that fails its checks returns its recorded (failed) summary."""
+    try:
+        return mh.run(validate(raw, mh.SCHEMA), out, comm=comm, quiet=True)
+    except RunFailed:
+        comm.barrier()
+        return json.loads((out.path / "summary.json").read_text())
+
+
+def plot(root: Path, readings: list[str], images: dict, table: dict, unit: str) -> None:
+    """The stratified heaps, one row per reading, one column per tau, with the colour key."""
+    fig = new_figure(figsize=(10.0, 2.6 * len(readings) + 0.4))
+    art = None
+    for k, name in enumerate(images):
+        ax = fig.add_subplot(len(readings), 3, k + 1)
+        H, img = images[name]
+        art = ax.pcolormesh(np.linspace(0, 1, img.shape[1]), H, img, shading="nearest",
+                            cmap="gray", vmin=0, vmax=1)
+        row = table[name]
+        lo = row["c_range"][0]
+        ax.set_title(f"{name.replace('_', ', ')}: {row['status']} (c_min {lo:.3g})", fontsize=8)
+        ax.set_xlabel("x~")
+        ax.set_ylabel(f"height ({unit})")
+    if art is not None:
+        fig.colorbar(art, ax=fig.axes, label="small-particle fraction of the deposit "
+                     "(light = small)")
+    fig.savefig(root / "fig43.png", dpi=130)
 
 
 def main() -> None:
@@ -95,6 +135,7 @@ def main() -> None:
     parser.add_argument("--out", default="runs/modulated_fig43")
     parser.add_argument("--cycles", type=int, default=4)
     parser.add_argument("--decimal", action="store_true", help="also the Lambda_s = 6.7 reading")
+    parser.add_argument("--nx", type=int, default=64)
     parser.add_argument("--nz", type=int, default=96)
     parser.add_argument("--dt", type=float, default=0.01)
     args = parser.parse_args()
@@ -102,31 +143,31 @@ def main() -> None:
     cycles = 1 if ci else args.cycles
     comm = MPI.COMM_WORLD
     root = Path(args.out)
-    table, images = {}, {}
+    table, images, failed, unit = {}, {}, [], "delta_0"
     readings = [r for r in READINGS if r != "decimal" or args.decimal]
     for reading in readings:
         for tau in TAUS:
             name = f"{reading}_tau{tau:g}"
             out = OutputDir.create(root / name, overwrite=True, comm=comm)
-            raw = case(reading, tau, cycles, ci, nz=args.nz, dt=args.dt)
-            summary = mh.run(validate(raw, mh.SCHEMA), out, comm=comm, quiet=True)
+            raw = case(reading, tau, cycles, ci, nx=args.nx, nz=args.nz, dt=args.dt)
+            summary = run_case(raw, out, comm)
+            if summary["status"] != "complete":
+                failed.append(f"{name} ({', '.join(summary.get('failed_checks', []))})")
+            unit = summary.get("height_unit", unit)
             table[name] = evidence(out.path, summary) if comm.rank == 0 else None
             if comm.rank == 0:
                 data = np.loadtxt(out.path / "heap.csv", delimiter=",", skiprows=1)
                 images[name] = (data[:, 0], data[:, 1:])
     if comm.rank == 0:
         (root / "fig43.json").write_text(json.dumps(table, indent=2))
-        fig = new_figure(figsize=(10.0, 2.6 * len(readings)))
-        for k, name in enumerate(images):
-            ax = fig.add_subplot(len(readings), 3, k + 1)
-            H, img = images[name]
-            ax.pcolormesh(np.linspace(0, 1, img.shape[1]), H, img, shading="nearest",
-                          cmap="gray", vmin=0, vmax=1)
-            ax.set_title(name.replace("_", ", "), fontsize=8)
-            ax.set_xlabel("x~")
-        fig.savefig(root / "fig43.png", dpi=130)
+        plot(root, readings, images, table, unit)
         for name, row in table.items():
             print(name, json.dumps(row))
+        if failed:
+            print(f"FAILED: {len(failed)} of {len(table)} cases failed their checks (outputs "
+                  f"kept, qualitative only): {'; '.join(failed)}")
+    if failed:
+        raise SystemExit(3)
 
 
 if __name__ == "__main__":

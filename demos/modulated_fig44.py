@@ -12,7 +12,11 @@ Run (serial or ``mpirun -n 2``)::
     python demos/modulated_fig44.py [--out runs/modulated_fig44] [--cycles 5]
 
 Writes ``<out>/case_<k>/`` (each a full scene run), ``<out>/fig44.png`` and ``<out>/fig44.json``.
-With ``CI`` set: 4 cycles on a coarse mesh.
+With ``CI`` set: 4 cycles at dt = 0.04.
+
+Resolution: 100 x 40 graded cells (the scene's default; 80 x 40 undershoots by 9e-4 at the feed
+corner in the slow phase, 40 x 20 by 2.5e-2), dt = 0.02, so every case stays within
+[-1e-3, 1 + 1e-3] and its run is "complete" (measured extremes in README, fig. 4.4).
 """
 
 import dolfinx_solver  # noqa: F401  (must precede dolfinx)
@@ -42,8 +46,7 @@ def scene(t_f: float, t_s: float, cycles: int, ci: bool) -> dict:
                   {"name": "slow", "Lambda": 3.71, "Pe": 5.9, "tau": 1.6 * scale, "q": Q_S,
                    "t": t_s}],
         "run": {"cycles": cycles, "snapshots": [float(cycles)]},
-        "numerics": {"nx": 40 if ci else 80, "nz": 20 if ci else 40, "dt": 0.05 if ci else 0.02,
-                     "bounds_tol": 0.2 if ci else 1e-3},
+        "numerics": {"nx": 100, "nz": 40, "dt": 0.04 if ci else 0.02},
         "outputs": {"fields": False},
     }
 

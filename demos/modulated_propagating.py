@@ -20,10 +20,15 @@ Run (serial or ``mpirun -n 2``)::
 Writes ``<out>/switching/``, ``<out>/propagating/`` (full scene runs), ``<out>/compare.png`` and
 ``<out>/compare.json``. With ``CI`` set: 3 cycles on a coarse mesh.
 
-Resolution: with delta = 12.5 mm the layer's interior small/large boundary is sharp
-(Lambda gamma~ Pe ~ 74); a step of the propagating flux compresses it and leaves undershoots that
-halve with the cells across the layer (-0.036 at 40, -0.018 at 80 cells), so these runs accept
-[-0.05, 1.05] (``numerics.bounds_tol``; the summaries record the extremes).
+**The propagating run ends "failed" on its bounds check, and so does the script (exit status
+3)**, after writing all its outputs; the switching run is "complete". With delta = 12.5 mm the
+layer's interior small/large boundary is sharp (Lambda gamma~ Pe ~ 74); each fast front steepens
+it obliquely across the layer within a few tenths of a second of the feed change, and P1 on the
+structured mesh undershoots there: in the first cycle c_min = -0.038 at 40 x 80, -0.0135 at
+80 x 80, -0.0104 at 160 x 80, -0.0099 at 80 x 160 (dt = 0.04; the same mechanism as fig. 4.3's,
+see ``demos/modulated_fig43.py``). [-1e-3, 1 + 1e-3] is out of reach at an affordable resolution,
+so the propagating numbers below (Delta H, Delta x) come from a failed run: qualitative, not
+validated.
 """
 
 import dolfinx_solver  # noqa: F401  (must precede dolfinx)
@@ -38,6 +43,7 @@ import numpy as np
 from mpi4py import MPI
 
 from femseg.config import validate
+from femseg.errors import RunFailed
 from femseg.output import OutputDir, new_figure
 from femseg.scenes import modulated_heap as mh
 
@@ -50,10 +56,18 @@ def scene(model: str, cycles: int, ci: bool) -> dict:
         "run": {"model": model, "cycles": cycles, "snapshots": [float(cycles)]},
         "front": {"t_reach": 4.0},
         "numerics": {"nx": 40 if ci else 80, "nz": 24 if ci else 80,
-                     "dt": 0.05 if ci else (0.04 if model == "propagating" else 0.02),
-                     "bounds_tol": 0.3 if ci else 0.05},
+                     "dt": 0.05 if ci else (0.04 if model == "propagating" else 0.02)},
         "outputs": {"fields": False},
     }
+
+
+def run_model(raw: dict, out: OutputDir, comm: MPI.Comm) -> dict:
+    """One scene run; a run that fails its checks returns its recorded (failed) summary."""
+    try:
+        return mh.run(validate(raw, mh.SCHEMA), out, comm=comm, quiet=True)
+    except RunFailed:
+        comm.barrier()
+        return json.loads((out.path / "summary.json").read_text())
 
 
 def main() -> None:
@@ -68,8 +82,7 @@ def main() -> None:
     result, images = {}, {}
     for model in ("switching", "propagating"):
         out = OutputDir.create(root / model, overwrite=True, comm=comm)
-        summary = mh.run(validate(scene(model, cycles, ci), mh.SCHEMA), out, comm=comm,
-                         quiet=True)
+        summary = run_model(scene(model, cycles, ci), out, comm)
         pen = summary["interpenetration"]
         result[model] = {
             "delta_H_mm": summary["layer_spacing"]["mean"],
@@ -80,7 +93,8 @@ def main() -> None:
             "eroded_fraction": float(np.sum(summary["budget"]["eroded"])
                                      / np.sum(summary["budget"]["fed"])),
             "c_range": [summary["concentration"]["min"], summary["concentration"]["max"]],
-            "budget_worst": summary["budget"]["worst"], "run_time_s": summary["run_time_s"]}
+            "budget_worst": summary["budget"]["worst"], "run_time_s": summary.get("run_time_s"),
+            "status": summary["status"], "failed_checks": summary.get("failed_checks", [])}
         if comm.rank == 0:
             data = np.loadtxt(out.path / "heap.csv", delimiter=",", skiprows=1)
             images[model] = (data[:, 0], data[:, 1:])
@@ -92,13 +106,21 @@ def main() -> None:
             art = ax.pcolormesh(np.linspace(0, 690.0, img.shape[1]), H, img, shading="nearest",
                                 cmap="gray", vmin=0, vmax=1)
             r = result[model]
-            ax.set_title(f"{model}: Delta H = {r['delta_H_mm'] or float('nan'):.2f} mm, "
+            ax.set_title(f"{model} ({r['status']}, c_min {r['c_range'][0]:.2g}): Delta H = "
+                         f"{r['delta_H_mm'] or float('nan'):.2f} mm, "
                          f"Delta x = {r['delta_x_mm'] or float('nan'):.0f} mm", fontsize=8)
             ax.set_xlabel("x (mm)")
             ax.set_ylabel("height (mm)")
         fig.colorbar(art, ax=fig.axes, label="c_small")
         fig.savefig(root / "compare.png", dpi=140)
         print(json.dumps(result, indent=1))
+    failed = [f"{m} ({', '.join(r['failed_checks'])})" for m, r in result.items()
+              if r["status"] != "complete"]
+    if failed:
+        if comm.rank == 0:
+            print(f"FAILED: {'; '.join(failed)} failed its checks (outputs kept, qualitative "
+                  "only)")
+        raise SystemExit(3)
 
 
 if __name__ == "__main__":

@@ -4,6 +4,7 @@ meshes, serial and 2 ranks."""
 
 import dolfinx_solver  # noqa: F401  (must precede dolfinx)
 
+import json
 import math
 
 import numpy as np
@@ -22,7 +23,7 @@ FIG42 = [{"name": "fast", "Lambda": 0.65, "Pe": 28.0, "tau": 2.0, "q": 2360.0, "
          {"name": "slow", "Lambda": 3.71, "Pe": 5.9, "tau": 1.6, "q": 200.0, "t": 20.0}]
 MILD = [{"name": "fast", "Lambda": 0.5, "Pe": 5.0, "tau": 1.2, "q": 2000.0, "t": 3.0},
         {"name": "slow", "Lambda": 1.5, "Pe": 4.0, "tau": 1.0, "q": 400.0, "t": 8.0}]
-"""Groups whose layer a 24 x 12 mesh resolves (fig. 4.2's need 80 x 40: demos/modulated_fig42)."""
+"""Groups whose layer a 24 x 12 mesh resolves (fig. 4.2's need 100 x 40: demos/modulated_fig42)."""
 MILD_SPACING = (2000.0 * 3.0 + 400.0 * 8.0) / 690.0
 SMALL = {"nx": 24, "nz": 12, "dt": 0.05}
 NO_OUTPUTS = {"fields": False, "profiles": False, "figures": False}
@@ -71,6 +72,54 @@ def test_bad_phases_name_their_key():
     p = _params(phases=[{"Lambda": 1.0, "Pe": 5.0, "tau": 1.0}], run={"model": "propagating"})
     with pytest.raises(FemsegError, match=r"phase\[0\].q"):
         mh.build_feed(p, mh.build_model(p))
+
+
+@pytest.mark.parametrize("model", ["switching", "propagating"])
+def test_layer_models_refuse_a_relaxed_bounds_check(model, mpi_tmp_path):
+    """numerics.bounds_tol above 1e-3 is bad input naming the field and the allowed range (a run
+    that leaves [-1e-3, 1 + 1e-3] must end failed, not be relaxed into complete); 1e-3 is
+    accepted."""
+    phases = [{"q": 2360.0, "t": 1.2}, {"q": 400.0, "t": 3.0}]
+    raw = {"phase": phases, "numerics": {**SMALL, "bounds_tol": 2e-3},
+           "run": {"model": model, "cycles": 1}, "outputs": NO_OUTPUTS}
+    with pytest.raises(FemsegError, match=r"numerics\.bounds_tol.*<= 0\.001") as err:
+        mh.run(validate(raw, mh.SCHEMA), OutputDir.create(mpi_tmp_path / model,
+                                                             comm=MPI.COMM_WORLD),
+               comm=MPI.COMM_WORLD, quiet=True)
+    assert err.value.field == "numerics.bounds_tol"
+    numerics = _params(numerics={"bounds_tol": 1e-3}).numerics
+    assert mh.LayerNumerics.from_params(numerics).nx == SMALL["nx"]
+
+
+def test_a_too_coarse_switching_run_fails_on_its_bounds_and_keeps_its_outputs(mpi_tmp_path):
+    """Fig. 4.2's groups on 40 x 20 cells (dt 0.05) undershoot by 2.5e-2 at the feed corner in
+    the slow phase (measured): the run ends failed, names the bounds check and what to change,
+    and keeps its summary, deposits and heap."""
+    comm = MPI.COMM_WORLD
+    raw = {"phase": FIG42, "numerics": {"nx": 40, "nz": 20, "dt": 0.05}, "run": {"cycles": 1},
+           "outputs": {**NO_OUTPUTS, "profiles": True}}
+    out = OutputDir.create(mpi_tmp_path / "coarse", comm=comm)
+    with pytest.raises(RunFailed, match="bounds") as err:
+        mh.run(validate(raw, mh.SCHEMA), out, comm=comm, quiet=True)
+    assert err.value.checks == ("bounds",) and "numerics.nx" in err.value.hint
+    summary = json.loads((out.path / "summary.json").read_text())
+    assert summary["status"] == "failed" and summary["failed_checks"] == ["bounds"]
+    assert summary["concentration"]["min"] < -1e-2 and summary["checks"]["sum_c"]["ok"]
+    assert (out.path / "deposits.npz").is_file() and (out.path / "heap.csv").is_file()
+
+
+def test_the_default_nx_bounds_fig_4_2s_slow_layer():
+    """The steady slow layer of fig. 4.2 (Lambda 3.71, Pe 5.9) on 40 graded cells across: the
+    old default nx = 80 undershoots by 8.6e-4 at the feed corner (inside the bounds by a hair;
+    with the switch transients of ten cycles -9.9e-4), the new default 100 is bounded (+2e-6,
+    measured)."""
+    assert mh.LayerNumerics().nx == 100 and validate({}, mh.SCHEMA).numerics.nx == 100
+    lows = {}
+    for nx in (80, 100):
+        problem = _switching(_params(phases=[FIG42[1]], numerics={"nx": nx, "nz": 40}))
+        problem.steady_state(0)
+        lows[nx] = problem.bounds(problem.C_old)[0]
+    assert lows[80] < -5e-4 and lows[100] > -1e-5, lows
 
 
 def test_constant_feed_reproduces_the_steady_heap_scene():

@@ -69,6 +69,17 @@ switching model's operators are precomputed per phase and scheme (the T-maps of
 :mod:`femseg.segregation_operator`; the inflow enters as a fixed vector times the feed
 fraction), the propagating model assembles once per step (split operator).
 
+**Bounds** (switching and propagating models): a run is "complete" only with every concentration
+in [-1e-3, 1 + 1e-3] (``numerics.bounds_tol`` at most 1e-3, :data:`LAYER_BOUNDS_TOL`); otherwise
+it ends "failed", naming the check, with its outputs kept. Measured: fig. 4.2's groups undershoot
+at the feed corner (x~ -> 0, z~ -> 0, where the mixed feed meets the surface boundary layer) in
+the slow phase by 8.6e-4, 1.4e-4 at nx = 80, 90 and are bounded (+2e-6) from nx = 100 (nz = 40),
+hence the default nx = 100; more startup steps or backward Euler do not change it (the steady
+layer's undershoot). Groups with a sharp interior small/large boundary (Lambda gamma~ Pe >~ 70:
+fig. 4.3's Lambda = 2, Pe = 60, the propagating demo's fronts) undershoot where it runs obliquely
+through the layer by O(h_x) (-0.066, -0.038, -0.022 at nx = 64, 128, 256): not bounded at an
+affordable resolution, so those runs fail (README, Known limitations).
+
 **Wedge** (``run.model = "wedge"``, :func:`build_wedge_problem`): lab-frame coordinates along and
 normal to the mean slope, mm and s. :mod:`femseg.meshes.wedge` (layer rows graded, a uniform bed
 band below), nodes moved vertically with the lumped rise rate of the flux model, the layer rigid
@@ -142,6 +153,8 @@ __all__ = [
 ]
 
 MODELS = ("switching", "propagating", "wedge")
+LAYER_BOUNDS_TOL = 1e-3
+"""Largest ``numerics.bounds_tol`` of the layer models: c in [-1e-3, 1 + 1e-3] or the run fails."""
 FEEDS = ("phases", "ramp", "sine", "trace")
 
 SCHEMA = Section(
@@ -271,7 +284,9 @@ SCHEMA = Section(
     ),
     Section(
         "numerics",
-        Field("nx", int, default=80, lo=2, hi=4000, doc="cells along x~"),
+        Field("nx", int, default=100, lo=2, hi=4000,
+              doc="cells along x~ (100: fig. 4.2's groups stay within [-1e-3, 1 + 1e-3] at "
+                  "nz = 40; 80 undershoots by 9e-4 at the feed corner, 40 by 2.5e-2)"),
         Field("nz", int, default=40, lo=2, hi=4000, doc="cells across the layer"),
         Field("dt", float, default=0.02, lo=0.0, hi=1.0, lo_open=True,
               doc="step in phase-local t~"),
@@ -294,8 +309,9 @@ SCHEMA = Section(
               doc="GMRES with ILU of the segregation-free step operator, built once per dt "
                   "(fast); ILU of each species' operator; or a direct LU solve (robust when "
                   "segregation dominates, Lambda Pe >> 1)"),
-        Field("bounds_tol", float, default=1e-3, lo=0.0, lo_open=True, hi=0.5,
-              doc="the run fails if a concentration leaves [-tol, 1 + tol]"),
+        Field("bounds_tol", float, default=LAYER_BOUNDS_TOL, lo=0.0, lo_open=True, hi=0.5,
+              doc="the run fails if a concentration leaves [-tol, 1 + tol]; at most 1e-3 for "
+                  "the switching and propagating models (issue 10), up to 0.5 for the wedge"),
         Field("linearisation", str, default="newton", choices=("newton", "picard"),
               doc="two species, eliminated closure: Newton on the flux gamma S c (1 - c) "
                   "(stable for any dt), or the lagged percolation velocity (Picard)"),
@@ -637,7 +653,7 @@ class DepositLedger:
 class LayerNumerics:
     """Discretisation of the layer rectangle (see the ``[numerics]`` section)."""
 
-    nx: int = 80
+    nx: int = 100
     nz: int = 40
     dt: float = 0.02
     scheme: str = "cn"
@@ -654,7 +670,17 @@ class LayerNumerics:
 
     @classmethod
     def from_params(cls, n: Params) -> LayerNumerics:
-        """From a validated ``[numerics]`` section."""
+        """From a validated ``[numerics]`` section.
+
+        Raises:
+            FemsegError: ``numerics.bounds_tol`` above :data:`LAYER_BOUNDS_TOL` (a layer-model
+                run that left [-1e-3, 1 + 1e-3] must end "failed", not be relaxed into
+                "complete").
+        """
+        if n.bounds_tol > LAYER_BOUNDS_TOL:
+            raise FemsegError("numerics.bounds_tol", f"{n.bounds_tol:g} relaxes the bounds check "
+                              "of the switching and propagating models",
+                              f"0 < bounds_tol <= {LAYER_BOUNDS_TOL:g}")
         return cls(nx=n.nx, nz=n.nz, dt=n.dt, scheme=n.scheme, startup_steps=n.startup_steps,
                    picard_sweeps=n.picard_sweeps or None, picard_tol=n.picard_tol,
                    picard_max=n.picard_max, steady_tol=n.steady_tol,
@@ -1520,8 +1546,8 @@ def run(config: Mapping[str, Any], out: OutputDir, *, comm: MPI.Comm, quiet: boo
             result = _run_layer(p, model, parts, out, run_, comm=comm, resume=resume)
         checks = result.pop("checks")
         tol = p.numerics.bounds_tol
-        run_.check_bounds(*checks.pop("bounds")["value"], allowed=(-tol, 1.0 + tol),
-                          hint="more cells across the layer or a smaller dt (numerics / wedge)")
+        bounds = checks.pop("bounds")
+        run_.check_bounds(*bounds["value"], allowed=(-tol, 1.0 + tol), hint=bounds["hint"])
         run_.check_sum(checks.pop("sum")["value"], tol=1e-6, hint="numerics.closure = eliminate")
         for name, c in checks.items():
             run_.check(name, value=c["value"], limit=c["limit"], ok=c["ok"], hint=c["hint"])
@@ -1672,7 +1698,10 @@ def _report(p: Params, model: ModulatedModel, setup: _Setup, out: OutputDir,
         checks={
             "bounds": {"ok": state["c_min"] >= -tol and state["c_max"] <= 1.0 + tol,
                        "value": [state["c_min"], state["c_max"]], "limit": [-tol, 1.0 + tol],
-                       "hint": "more cells across the layer (numerics.nz) or a smaller dt"},
+                       "hint": "more cells along x~ (numerics.nx; fig. 4.2's groups need 100 at "
+                               "nz = 40) or across the layer (numerics.nz), or a smaller dt; a "
+                               "sharp interior small/large boundary (Lambda gamma~ Pe >~ 70) "
+                               "undershoots by O(h_x), out of reach of an affordable mesh"},
             "sum": {"ok": state["sum_drift"] <= 1e-6, "value": state["sum_drift"],
                     "limit": 1e-6, "hint": "closure = eliminate, or more Picard sweeps"},
             "budget": {"ok": float(budget_error.max()) <= 1e-8,

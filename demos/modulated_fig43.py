@@ -31,17 +31,19 @@ stratified heaps, one row per reading, with the colour key) and ``<out>/fig43.js
 evidence table with each case's status). With ``CI`` set, one cycle on a coarse mesh.
 
 **Every case ends "failed" on its bounds check, and so does the script (exit status 3)**, after
-writing all its outputs. The phase with Lambda = 2, Pe = 60 (in both readings) has a sharp
-interior small/large boundary (Lambda gamma~ Pe ~ 240 at the layer's upper half: width ~4e-3
-delta) that runs obliquely through the layer; P1 on the structured mesh undershoots there by
-O(h_x), whatever the cells across the layer, the time step or the start: its steady layer alone
-reaches c = -0.066, -0.038, -0.022 at nx = 64, 128, 256 (nz = 96), -0.054 at 64 x 192; a
-triangulation with the other diagonal (-0.055), quadrilaterals (-0.050) and quadrilaterals with
-vertex (Gauss-Lobatto) quadrature (-0.043) do not remove it, and added streamwise diffusion of the
-upwind size h_x |u|/2 only halves it. Reaching [-1e-3, 1 + 1e-3] would take nx ~ 10^4 (hours per
+writing all its outputs. The phase with Lambda = 2, Pe = 60 (in both readings) has a sharp interior
+small/large boundary (Lambda gamma~ Pe ~ 230 at z~ = -0.18, where the undershoot sits: width ~4e-3
+delta) that runs obliquely through the layer; P1 on the structured mesh undershoots there by O(h_x)
+(measured, the steady layer of that phase alone, so no start or step effect): c_min = -0.066,
+-0.038, -0.022 at nx = 64, 128, 256 (nz = 96), -0.054 at 64 x 192; the other diagonal (-0.055),
+quadrilaterals (-0.050), quadrilaterals with vertex (Gauss-Lobatto) quadrature (-0.043) and an
+added streamwise diffusion h_x |u|/2 (-0.030) or h_x |u| (-0.016) (trials with temporary code, not
+kept) do not remove it. Reaching [-1e-3, 1 + 1e-3] would take an extrapolated nx ~ 10^4 (hours per
 case), so the runs keep the strict check and fail; their deposits are the qualitative evidence of
-the table below, not a validated result. Direct (LU) solves, a mixed start, 64 x 96 graded cells,
-dt = 0.01 (about 4 min on 2 ranks for the six cases).
+BENCHMARKS.md, not a validated result: the six cases reach c_min = -0.072 ... -0.103 (measured
+2026-12-15, 12.8 min on 2 ranks with other jobs loading the machine to a load average of 7; the
+same numerics took ~3 min on the quiet machine). Direct (LU) solves, a mixed start, 64 x 96 graded
+cells, dt = 0.01.
 """
 
 import dolfinx_solver  # noqa: F401  (must precede dolfinx)

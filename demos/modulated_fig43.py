@@ -81,7 +81,11 @@ def case(reading: str, tau: float, cycles: int, ci: bool, *, nx: int = 64, nz: i
 
 
 def evidence(out: Path, summary: dict) -> dict:
-    """Phase-resolved deposit compositions from the run's ledger."""
+    """Phase-resolved deposit compositions from the run's ledger (status and error only for a run
+    that stopped before writing one, e.g. a diverged decimal reading)."""
+    if not (out / "deposits.npz").is_file():
+        return {"status": summary["status"], "failed_checks": summary.get("failed_checks", []),
+                "error": summary.get("error")}
     with np.load(out / "deposits.npz") as data:
         dep, rows, x = data["deposit"], data["rows"], data["x"]
     comp = dep[:, :, 0] / np.maximum(dep.sum(axis=2), 1e-300)
@@ -116,7 +120,9 @@ def plot(root: Path, readings: list[str], images: dict, table: dict, unit: str) 
     """The stratified heaps, one row per reading, one column per tau, with the colour key."""
     fig = new_figure(figsize=(10.0, 2.6 * len(readings) + 0.4))
     art = None
-    for k, name in enumerate(images):
+    for k, name in enumerate(table):
+        if name not in images:
+            continue
         ax = fig.add_subplot(len(readings), 3, k + 1)
         H, img = images[name]
         art = ax.pcolormesh(np.linspace(0, 1, img.shape[1]), H, img, shading="nearest",
@@ -157,7 +163,7 @@ def main() -> None:
                 failed.append(f"{name} ({', '.join(summary.get('failed_checks', []))})")
             unit = summary.get("height_unit", unit)
             table[name] = evidence(out.path, summary) if comm.rank == 0 else None
-            if comm.rank == 0:
+            if comm.rank == 0 and (out.path / "heap.csv").is_file():
                 data = np.loadtxt(out.path / "heap.csv", delimiter=",", skiprows=1)
                 images[name] = (data[:, 0], data[:, 1:])
     if comm.rank == 0:

@@ -286,7 +286,7 @@ SCHEMA = Section(
         "numerics",
         Field("nx", int, default=100, lo=2, hi=4000,
               doc="cells along x~ (100: fig. 4.2's groups stay within [-1e-3, 1 + 1e-3] at "
-                  "nz = 40; 80 undershoots by 9e-4 at the feed corner, 40 by 2.5e-2)"),
+                  "nz = 40; 80 undershoots by 9e-4 at the feed corner, 40 x 20 by 2.5e-2)"),
         Field("nz", int, default=40, lo=2, hi=4000, doc="cells across the layer"),
         Field("dt", float, default=0.02, lo=0.0, hi=1.0, lo_open=True,
               doc="step in phase-local t~"),

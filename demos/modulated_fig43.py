@@ -164,7 +164,7 @@ def main() -> None:
             unit = summary.get("height_unit", unit)
             table[name] = evidence(out.path, summary) if comm.rank == 0 else None
             if comm.rank == 0 and (out.path / "heap.csv").is_file():
-                data = np.loadtxt(out.path / "heap.csv", delimiter=",", skiprows=1)
+                data = np.genfromtxt(out.path / "heap.csv", delimiter=",", skip_header=1)
                 images[name] = (data[:, 0], data[:, 1:])
     if comm.rank == 0:
         (root / "fig43.json").write_text(json.dumps(table, indent=2))

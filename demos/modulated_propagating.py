@@ -96,7 +96,7 @@ def main() -> None:
             "budget_worst": summary["budget"]["worst"], "run_time_s": summary.get("run_time_s"),
             "status": summary["status"], "failed_checks": summary.get("failed_checks", [])}
         if comm.rank == 0:
-            data = np.loadtxt(out.path / "heap.csv", delimiter=",", skiprows=1)
+            data = np.genfromtxt(out.path / "heap.csv", delimiter=",", skip_header=1)
             images[model] = (data[:, 0], data[:, 1:])
     if comm.rank == 0:
         (root / "compare.json").write_text(json.dumps(result, indent=2))

@@ -1671,8 +1671,10 @@ def _report(p: Params, model: ModulatedModel, setup: _Setup, out: OutputDir,
     H, x, image = stratified_heap(ledger, rows=an.image_rows)
     if comm.rank == 0:
         if p.outputs.profiles:
-            out.write_csv("heap.csv", ["H"] + [f"x{i}" for i in range(x.size)],
-                          np.column_stack([H, image]))
+            # empty above a column's top (uneven tops after erosion: a non-cyclic feed)
+            table = [[v if math.isfinite(v) else None for v in row]
+                     for row in np.column_stack([H, image]).tolist()]
+            out.write_csv("heap.csv", ["H"] + [f"x{i}" for i in range(x.size)], table)
             import io
 
             buf = io.BytesIO()

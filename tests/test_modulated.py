@@ -200,6 +200,24 @@ def test_layer_spacing_is_the_mass_conservation_value(cycled):
     assert upstream > 0.55 and downstream < 0.25  # small deposit upstream, large downstream
 
 
+def test_heap_csv_is_empty_above_an_eroded_column(mpi_tmp_path):
+    """Uneven column tops (erosion of a non-cyclic feed) leave NaN in the heap image above the
+    shorter column; heap.csv gets empty cells there (read back as NaN), finite values elsewhere."""
+    ledger = mh.DepositLedger(np.linspace(0.0, 1.0, 3), 2)
+    layer = np.array([[0.3, 0.7], [0.5, 0.5], [0.1, 0.1]])
+    for erosion in (np.zeros((3, 2)), np.array([[0.0, 0.0], [0.0, 0.0], [0.15, 0.0]])):
+        ledger.record(t=1.0, dt=1.0, phase=0, t_phys=1.0, deposit=layer, erosion=erosion)
+    H, _, image = mh.stratified_heap(ledger, rows=20)
+    assert np.isnan(image[:, 2]).any() and np.isfinite(image[:, :2]).all()
+    out = OutputDir.create(mpi_tmp_path / "heap", comm=MPI.COMM_WORLD)
+    if out.comm.rank == 0:
+        out.write_csv("heap.csv", ["H", "x0", "x1", "x2"], mh.heap_table(H, image))
+    out.comm.barrier()
+    back = np.genfromtxt(out.path / "heap.csv", delimiter=",", skip_header=1)
+    assert np.array_equal(np.isnan(back[:, 1:]), np.isnan(image))
+    assert np.allclose(back[:, 1:][np.isfinite(image)], image[np.isfinite(image)], rtol=1e-15)
+
+
 def test_signal_period_and_boundary_position():
     dh = 0.01
     H = np.arange(0.0, 30.0, dh)

@@ -146,6 +146,7 @@ __all__ = [
     "Phase",
     "build_model",
     "check_printed_groups",
+    "heap_table",
     "interpenetration",
     "layer_spacing",
     "run",
@@ -1249,6 +1250,16 @@ def stratified_heap(ledger: DepositLedger, *, rows: int, species: int = 0,
     return H, ledger.x, image
 
 
+def heap_table(H: np.ndarray, image: np.ndarray) -> list[list[float | None]]:
+    """Rows ``(H, image row)`` of ``heap.csv``: ``None`` (an empty cell) above a column's top.
+
+    The image is NaN there (:func:`stratified_heap`; uneven tops after the erosion of a
+    non-cyclic feed), and the output writer refuses non-finite numbers.
+    """
+    return [[v if math.isfinite(v) else None for v in row]
+            for row in np.column_stack([H, image]).tolist()]
+
+
 def boundary_position(x: np.ndarray, c_small: np.ndarray, threshold: float) -> float:
     """Where the small-particle fraction of a deposit first falls below ``threshold``.
 
@@ -1671,10 +1682,8 @@ def _report(p: Params, model: ModulatedModel, setup: _Setup, out: OutputDir,
     H, x, image = stratified_heap(ledger, rows=an.image_rows)
     if comm.rank == 0:
         if p.outputs.profiles:
-            # empty above a column's top (uneven tops after erosion: a non-cyclic feed)
-            table = [[v if math.isfinite(v) else None for v in row]
-                     for row in np.column_stack([H, image]).tolist()]
-            out.write_csv("heap.csv", ["H"] + [f"x{i}" for i in range(x.size)], table)
+            out.write_csv("heap.csv", ["H"] + [f"x{i}" for i in range(x.size)],
+                          heap_table(H, image))
             import io
 
             buf = io.BytesIO()

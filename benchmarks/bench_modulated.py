@@ -8,7 +8,9 @@ Run (serial, or ``mpirun -n 2``; ``--parts`` picks a subset)::
   (nx, nz, dt); reference: the finest run. Errors: the deposit of the last cycle (max and RMS
   over bottom nodes and steps of |c_small - ref|, the reference interpolated to each run's
   nodes and times), the interpenetration length Delta x of the last cycle and the layer spacing
-  Delta H (against mass conservation, exact for every resolution: a check, not an error).
+  Delta H (against mass conservation, exact for every resolution: a check, not an error). Every
+  run keeps the strict bounds check [-1e-3, 1 + 1e-3]; a setting that leaves it ends "failed"
+  and its row says so (``status``), its errors still measured from the kept outputs.
 * ``wedge``: fig. 4.6 (q 35 -> 65 cm^2/s) to t = 4 s at several (nx, n_layer, n_bed, dt, scheme);
   reference: the finest run. Errors: c_small over layer and bed at t = 4 s (max and RMS over the
   coarse run's nodes, the reference evaluated there by linear interpolation on its own mesh),
@@ -37,8 +39,8 @@ from femseg.scenes import modulated_heap as mh
 
 FIG42 = [{"name": "fast", "Lambda": 0.65, "Pe": 28.0, "tau": 2.0, "q": 2360.0, "t": 5.0},
          {"name": "slow", "Lambda": 3.71, "Pe": 5.9, "tau": 1.6, "q": 200.0, "t": 20.0}]
-FIG42_RUNS = [(40, 20, 0.05), (60, 30, 0.03), (80, 40, 0.02), (120, 60, 0.0125),
-              (160, 80, 0.01)]  # the last is the reference
+FIG42_RUNS = [(40, 20, 0.05), (60, 30, 0.03), (80, 40, 0.02), (100, 40, 0.02), (120, 60, 0.0125),
+              (160, 80, 0.01)]  # the last is the reference; 100 x 40 the demo's
 WEDGE_RUNS = [(46, 16, 20, 0.02, "euler"), (69, 24, 30, 0.01, "euler"),
               (92, 32, 30, 0.0075, "euler"), (138, 48, 40, 0.005, "euler"),
               (138, 48, 40, 0.005, "cn"), (138, 24, 40, 0.005, "euler"),
@@ -61,7 +63,7 @@ def fig42(root: Path) -> list[dict]:
     runs = {}
     for nx, nz, dt in FIG42_RUNS:
         raw = {"phase": FIG42, "run": {"cycles": 10}, "outputs": NO_FILES,
-               "numerics": {"nx": nx, "nz": nz, "dt": dt, "bounds_tol": 0.05}}
+               "numerics": {"nx": nx, "nz": nz, "dt": dt}}
         summary, path = _run(raw, root, f"fig42_{nx}x{nz}_dt{dt:g}")
         with np.load(path / "deposits.npz") as d:
             dep, rows_t, x = d["deposit"], d["rows"][:, 0], d["x"]
@@ -76,8 +78,8 @@ def fig42(root: Path) -> list[dict]:
         ref = np.array([np.interp(t[last], ref_t, on_x[:, j]) for j in range(x.size)]).T
         err = np.abs(c[last] - ref)
         pen, ref_pen = summary["interpenetration"], ref_summary["interpenetration"]
-        rows.append({"nx": key[0], "nz": key[1], "dt": key[2],
-                     "run_time_s": summary["run_time_s"],
+        rows.append({"nx": key[0], "nz": key[1], "dt": key[2], "status": summary["status"],
+                     "run_time_s": summary.get("run_time_s"),
                      "deposit_max_err": float(err.max()),
                      "deposit_rms_err": float(np.sqrt(np.mean(err**2))),
                      "delta_x_last": pen["delta_x_tilde"][-1],

@@ -311,9 +311,7 @@ HOPPER_CASES = {
                                                   "initial.file": "/no/such/state.npz"},
                                          field="initial.file", allowed="state_"),
     "hopper-heights-above-the-fill": Case(
-        HOPPER, {"run.heights": [5000.0]}, field="run.heights[0]", allowed="mm",
-        xfail="femseg/scenes/hopper.py:783 skips every run.heights above the surface without a "
-              "word: a height above hopper.H (840 mm) never gives a profile"),
+        HOPPER, {"run.heights": [5000.0]}, field="run.heights[0]", allowed="mm"),
     "hopper-unknown-key": Case(HOPPER, {"numerics.h_cell": 5.0}, allowed="h_layer"),
     "hopper-supg-unknown": Case(HOPPER, {"numerics.supg": "full"}, allowed="bulk"),
 }
@@ -327,9 +325,7 @@ FILL_CASES = {
     "fill-delta-zero": Case(FILL, {"fill.delta": 0.0}, allowed=POS),
     "fill-D-nan": Case(FILL, {"fill.D": math.nan}, allowed=FINITE),
     "fill-W_f-wider-than-hopper": Case(
-        FILL, {"fill.W_f": 500.0}, allowed="400) mm",
-        xfail="femseg/filling.py:149 (FillGeometry) checks W_f in m and hopper_fill.py scopes it "
-              "as 'fill.W_f: got 0.5 (allowed: (0, 0.4) m)': the file speaks mm"),
+        FILL, {"fill.W_f": 500.0}, allowed="400) mm"),
     "fill-duty-above-one": Case(FILL, {"fill.modulation.duty": 1.5}, allowed="[0, 1]"),
     "fill-modulation-model-unknown": Case(FILL, {"fill.modulation.model": "propagating"},
                                           allowed="quasi_steady"),

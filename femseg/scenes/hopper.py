@@ -52,7 +52,7 @@ import dolfinx_solver  # noqa: F401  (must precede dolfinx)
 import io
 import math
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -912,6 +912,14 @@ def _discharge_outputs(sim: HopperDischarge, out: OutputDir, p: Params,
     return {"psd": psds, "samples": samples}
 
 
+def _refuse_heights_above(heights: Sequence[float], top_mm: float) -> None:
+    """A width-profile height at or above the initial surface would never give a profile."""
+    for i, h in enumerate(heights):
+        if h >= top_mm:
+            raise FemsegError(f"run.heights[{i}]", f"{h:g} mm is not below the initial surface",
+                              f"0 < height < {top_mm:g} mm")
+
+
 def run(config: Mapping[str, Any], out: OutputDir, *, comm: MPI.Comm, quiet: bool = False,
         resume: bool = False) -> dict[str, Any]:
     """Run the hopper discharge scene and write its outputs into ``out`` (module docstring).
@@ -933,6 +941,7 @@ def run(config: Mapping[str, Any], out: OutputDir, *, comm: MPI.Comm, quiet: boo
         if srun.finished:
             return srun.data
         model = build_model(p)
+        _refuse_heights_above(p.run.heights, float(model.geometry.z_c(0.0)) / MM)
         if init.state == "file" and init.file is None:
             raise FemsegError("initial.file", "required for state = file", "a path")
         fill = None

@@ -39,7 +39,7 @@ import numpy as np
 from mpi4py import MPI
 
 from femseg.config import TABLE, Field, Params, Section
-from femseg.errors import FemsegError
+from femseg.errors import FemsegError, require_range
 from femseg.filling import (
     DELTA_EXPONENT, FilledHopper, FillFeed, FillGeometry, HeapDeposits, HeapPhase,
     QuasiSteadyDeposit, fill_hopper, heap_numerics, restore_volumes,
@@ -171,6 +171,8 @@ def compute_fill(p: Params, *, geometry, mixture: Mixture, segregation_mm: np.nd
     """
     f = p.fill
     start = time.perf_counter()
+    require_range("fill.W_f", f.W_f, 0.0, geometry.hopper.W / MM, lo_open=True, hi_open=True,
+                  units="mm")  # FillGeometry checks it again, in m
     try:
         fg = FillGeometry(hopper=geometry.hopper, W_f=f.W_f * MM,
                           phi_deg=p.hopper.eta if f.phi is None else f.phi)

@@ -9,8 +9,7 @@ choices, no traceback and no NumPy reprs, and no output directory left behind.
 The cases must fail in set-up: :meth:`SceneRun.start` is replaced by one that refuses with the
 field ``accepted``, so a case the scene accepts fails its assertions at once instead of running
 the demo (and a mesh too large for the machine never gets allocated: the resource guard refuses
-it first, naming the key). Inputs the hopper and modulated-heap modules still accept, whose
-fix belongs to those modules, are strict xfails with the reason.
+it first, naming the key). A case may carry a strict xfail with its reason (none does now).
 """
 
 import dolfinx_solver  # noqa: F401  (must precede dolfinx)

@@ -28,7 +28,7 @@ import numpy as np
 from mpi4py import MPI
 
 from femseg.config import validate
-from femseg.scenes import chute
+from femseg.scenes import chute, chute_output
 from femseg.scenes.layer import march_layer, solve_layer_2d
 
 RESULTS = Path(__file__).parent / "results" / "chute.md"
@@ -90,7 +90,7 @@ def main() -> None:
         row["2d"] = (float(np.abs(sample(s2, z_ref) - R).max()), t, s2.picard_iterations[0])
         row["dofs_2d"] = s2.dofs
         for scheme in ("euler", "cn"):
-            diff = chute.path_difference({"march": sols[scheme], "2d": s2})
+            diff = chute_output.path_difference({"march": sols[scheme], "2d": s2})
             row[f"diff_{scheme}"] = diff["max_diff"]
         row["min_2d"] = s2.bounds[0]
         rows.append(row)

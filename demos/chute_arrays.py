@@ -7,7 +7,7 @@ profile u~ = z~ to x~ = 1, and the composites are gathered into one ``sweep.png`
 * fig. 2.5: Pe x alpha_m, mixed inlet, alpha_s = 1 mm, alpha_l = 3 mm;
 * fig. 2.7: the same with the "inverted" inlet of eq. (2.21);
 * fig. 2.6: kappa_lm x kappa_ms at Pe = 100, mixed inlet; shaded boxes are pairs that no
-  1-3 mm glass mixture realises (:func:`femseg.scenes.chute.kappa_accessible`).
+  1-3 mm glass mixture realises (:func:`femseg.scenes.chute_output.kappa_accessible`).
 
 Run (set ``CI=1`` for a reduced array)::
 
@@ -24,7 +24,7 @@ from pathlib import Path
 from mpi4py import MPI
 
 from femseg.run import run_sweep_table
-from femseg.scenes.chute import kappa_accessible
+from femseg.scenes.chute_output import kappa_accessible
 
 CI = bool(os.environ.get("CI"))
 PECLET = [10.0, 100.0] if CI else [10.0, 100.0, 1000.0]

@@ -26,7 +26,7 @@ from mpi4py import MPI
 
 from femseg.config import validate
 from femseg.output import OutputDir, new_figure
-from femseg.scenes import chute
+from femseg.scenes import chute, chute_output
 from femseg.sweep import run_cases
 
 CI = bool(os.environ.get("CI"))
@@ -81,7 +81,7 @@ def main() -> None:
             twin.plot(case.profile.shear(z), z, "k--")
             twin.set_xlabel("gamma~")
             ax.set_title(title)
-            chute.plot_composite(axes[1, col], case, sol)
+            chute_output.plot_composite(axes[1, col], case, sol)
             print(f"{name}: {title}: conservation error "
                   f"{float(np.max(sol.conservation_error)):.1e}, Picard "
                   f"{sum(sol.picard_iterations)}, c in [{sol.bounds[0]:.2e}, {sol.bounds[1]:.4f}]")

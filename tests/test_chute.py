@@ -9,7 +9,7 @@ import pytest
 
 from femseg.config import validate
 from femseg.errors import FemsegError
-from femseg.scenes import chute
+from femseg.scenes import chute, chute_output
 
 
 def params(**sections):
@@ -103,13 +103,13 @@ def test_kappa_accessible_region_of_fig26():
         a_m = rng.uniform(a_s, a_l)
         S = lambda a, b: min(a, b) * math.log(a / b)  # noqa: E731
         k_lm, k_ms = S(a_l, a_m) / S(a_l, a_s), S(a_m, a_s) / S(a_l, a_s)
-        assert chute.kappa_accessible(k_lm, k_ms)
-    assert chute.kappa_accessible(0.0, 1.0) and chute.kappa_accessible(1.0, 0.0)
-    assert not chute.kappa_accessible(1.0, 1.0)
-    assert not chute.kappa_accessible(0.2, 0.2)
+        assert chute_output.kappa_accessible(k_lm, k_ms)
+    assert chute_output.kappa_accessible(0.0, 1.0) and chute_output.kappa_accessible(1.0, 0.0)
+    assert not chute_output.kappa_accessible(1.0, 1.0)
+    assert not chute_output.kappa_accessible(0.2, 0.2)
     k = chute.make_case(params(mixture={"sizes": [1.0, 2.0, 3.0]})).kappa  # fig. 2.8: on the edge
-    assert chute.kappa_accessible(k[2, 1], k[1, 0])
-    assert not chute.kappa_accessible(k[2, 1] + 0.01, k[1, 0])
+    assert chute_output.kappa_accessible(k[2, 1], k[1, 0])
+    assert not chute_output.kappa_accessible(k[2, 1] + 0.01, k[1, 0])
 
 
 def test_dimensionless_mode_overrides_pe_and_kappa():
@@ -123,7 +123,7 @@ def test_both_paths_agree_on_a_coarse_grid():
     # and the guard refuses it (numerics.nx); refining x, not z, removes it (measured)
     p = params(numerics={"path": "both", "n_cells": 20, "dx": 0.025, "nx": 160, "nz": 20})
     sols = chute.solve(chute.make_case(p))
-    diff = chute.path_difference(sols)
+    diff = chute_output.path_difference(sols)
     assert diff["max_diff"] < 0.05 and diff["x_min"] == 0.1
     assert np.all(sols["2d"].conservation_error < 1e-8)
 

@@ -13,10 +13,8 @@ depths ``inlet.z``, linearly interpolated). Paths: ``"march"`` (x~-marching on a
 :func:`femseg.scenes.layer.march_layer`), ``"2d"`` (:func:`~femseg.scenes.layer.solve_layer_2d`)
 or ``"both"`` (and their max difference on the 2-D nodes).
 
-Outputs in the run directory: ``summary.json``; ``profiles.csv`` (c_i(z~) at the stations);
-``field.npz`` (structured ``x``, ``z``, ``c[x, z, species]``); ``fields.bp`` (VTX, P1 Functions
-on the ``(x~, z~)`` rectangle, for ParaView); ``composite.png`` (fig. 2.4-2.9 colouring with the
-``c_i = 0.75`` contours) and ``profiles.png`` (fig. 2.4(c)).
+Outputs in the run directory: ``summary.json`` and ``field.npz`` (structured ``x``, ``z``,
+``c[x, z, species]``), the rest by :mod:`femseg.scenes.chute_output`.
 """
 
 from __future__ import annotations
@@ -28,17 +26,20 @@ import time
 from typing import Any
 
 import numpy as np
-from dolfinx import fem, mesh
 from mpi4py import MPI
 
 from femseg import groups
 from femseg.config import OUTPUTS, Field, Params, Section, register_schema
 from femseg.errors import FemsegError, format_values
 from femseg.kinematics.chute import ChuteProfile, make_chute_profile
-from femseg.output import FieldWriter, OutputDir, new_figure, plot_field, rgb_composite
+from femseg.output import OutputDir
 from femseg.marching import SCHEMES
 from femseg.progress import Progress
 from femseg.scenes.base import SceneRun
+from femseg.scenes.chute_output import (  # sweep_figure: the hook femseg.run calls
+    diagnostics, path_difference, profile_stations, sweep_figure, write_fields, write_figures,
+    write_profiles,
+)
 from femseg.scenes.layer import (
     COUPLINGS, LayerKinematics, LayerSolution, march_layer, solve_layer_2d,
 )
@@ -51,9 +52,7 @@ __all__ = [
     "SCHEMA",
     "ChuteCase",
     "inverted_inlet",
-    "kappa_accessible",
     "make_case",
-    "path_difference",
     "run",
     "solve",
     "sweep_figure",
@@ -191,7 +190,7 @@ class ChuteCase:
         self.profile = _profile(params.profile)
         self.fractions = self._fractions(mix.fractions)
         self.inlet = self._inlet(params.inlet)
-        _stations(params)  # checked in set-up, before any mesh
+        profile_stations(params)  # checked in set-up, before any mesh
 
     def _override_kappa(self, flow: Params) -> None:
         if self.medium is None or flow.kappa_lm is None or flow.kappa_ms is None:
@@ -281,37 +280,12 @@ def inverted_inlet(z: np.ndarray, *, large: int, medium: int, small: int) -> np.
     return c
 
 
-def kappa_accessible(kappa_lm: float, kappa_ms: float, *, ratio_max: float = 3.0,
-                     tol: float = 1e-9) -> bool:
-    """Whether (kappa_lm, kappa_ms) is realised by sizes 1 <= a_s < a_m < a_l <= 3 mm (fig. 2.6).
-
-    With eq. (3.3), kappa depends on r_m = a_m/a_s and r_l = a_l/a_s only:
-    kappa_ms = ln r_m / ln r_l =: t and kappa_lm = r_m ln(r_l/r_m) / ln r_l = r_l^t (1 - t), so
-    for fixed t in [0, 1] kappa_lm sweeps [1 - t, ratio_max^t (1 - t)] as r_l runs over
-    (1, ratio_max] (limits included: the bidisperse edges).
-    """
-    t = kappa_ms
-    if not -tol <= t <= 1.0 + tol:
-        return False
-    t = min(max(t, 0.0), 1.0)
-    return (1.0 - t) - tol <= kappa_lm <= ratio_max**t * (1.0 - t) + tol
-
-
 def make_case(params: Params) -> ChuteCase:
     """Build the :class:`ChuteCase` of validated parameters (raises FemsegError on bad input)."""
     return ChuteCase(params)
 
 
 # -- solving -----------------------------------------------------------------------------------
-
-def _stations(params: Params) -> np.ndarray:
-    x_end = params.domain.x_end
-    st = np.asarray(params.domain.stations, dtype=float)
-    if np.any(st > x_end + 1e-12):
-        raise FemsegError("domain.stations", f"got {format_values(st)}",
-                          f"values in [0, {x_end:g}] (domain.x_end)")
-    return st
-
 
 def solve(case: ChuteCase, *, comm: MPI.Comm = MPI.COMM_WORLD,
           progress: Progress | None = None) -> dict[str, LayerSolution]:
@@ -343,193 +317,13 @@ def solve(case: ChuteCase, *, comm: MPI.Comm = MPI.COMM_WORLD,
     if num["path"] in ("march", "both"):
         out["march"] = march_layer(case.kinematics, n_cells=num.n_cells, scheme=num.scheme,
                                    tol=num.tol, dx=num.dx, coupling=num.coupling,
-                                   stations=_stations(case.params), record_steps=True,
+                                   stations=profile_stations(case.params), record_steps=True,
                                    on_step=on_step, **common)
     if num["path"] in ("2d", "both"):
         guess = out.get("march", "mixed")
         out["2d"] = solve_layer_2d(case.kinematics, nx=num.nx, nz=num.nz, guess=guess,
                                    supg=num.supg, comm=comm, **common)
     return out
-
-
-def _march_on_grid(m: LayerSolution, x: np.ndarray, z: np.ndarray) -> np.ndarray:
-    """Bilinear interpolation of a marching solution onto the grid ``x`` x ``z``."""
-    from scipy.interpolate import RegularGridInterpolator
-
-    X, Z = np.meshgrid(x, z, indexing="ij")
-    pts = np.column_stack([X.ravel(), Z.ravel()])
-    return np.stack([RegularGridInterpolator((m.x, m.z), m.c[:, :, i])(pts).reshape(X.shape)
-                     for i in range(m.c.shape[2])], axis=-1)
-
-
-def path_difference(sols: dict[str, LayerSolution], *, x_min: float = 0.1) -> dict[str, float]:
-    """Max |c_march - c_2d| on the 2-D nodes: for x~ >= x_min and everywhere.
-
-    Near x~ = 0 the two differ at O(1) in the no-slip corner (u~ = 0, where the weak 2-D inflow
-    does not pin c), so the comparison of record excludes the first ``x_min`` of the domain.
-    """
-    s2 = sols["2d"]
-    diff = np.abs(_march_on_grid(sols["march"], s2.x, s2.z) - s2.c)
-    return {"max_diff": float(diff[s2.x >= x_min - 1e-12].max()), "x_min": x_min,
-            "max_diff_everywhere": float(diff.max())}
-
-
-# -- outputs -----------------------------------------------------------------------------------
-
-def _species_names(case: ChuteCase) -> list[str]:
-    return [f"c_{i}_{a:g}mm" for i, a in enumerate(case.sizes)]
-
-
-def _write_profiles(out: OutputDir, case: ChuteCase, sol: LayerSolution) -> None:
-    rows = []
-    for xs in _stations(case.params):
-        k = int(np.argmin(np.abs(sol.x - xs)))
-        rows += [[sol.x[k], z, *c] for z, c in zip(sol.z, sol.c[k], strict=True)]
-    out.write_csv("profiles.csv", ["x_over_L", "z_over_delta", *_species_names(case)], rows)
-
-
-def _write_fields(out: OutputDir, case: ChuteCase, sol: LayerSolution, comm: MPI.Comm) -> None:
-    """VTX P1 fields on the (x~, z~) rectangle; marching grids are copied node by node."""
-    if sol.functions:
-        functions = sol.functions
-    else:
-        nx, nz = sol.x.size - 1, sol.z.size - 1
-        uniform = (np.allclose(np.diff(sol.x), sol.x[1] - sol.x[0])
-                   and np.allclose(np.diff(sol.z), sol.z[1] - sol.z[0]))
-        x, z, c = sol.x, sol.z, sol.c
-        if not uniform:
-            x = np.linspace(sol.x[0], sol.x[-1], nx + 1)
-            c = _march_on_grid(sol, x, z)
-        msh = mesh.create_rectangle(comm, [[x[0], z[0]], [x[-1], z[-1]]], [nx, nz],
-                                    mesh.CellType.triangle)
-        V = fem.functionspace(msh, ("Lagrange", 1))
-        xy = V.tabulate_dof_coordinates()
-        i = np.rint((xy[:, 0] - x[0]) / (x[-1] - x[0]) * nx).astype(int)
-        j = np.rint((xy[:, 1] - z[0]) / (z[-1] - z[0]) * nz).astype(int)
-        functions = []
-        for s in range(c.shape[2]):
-            f = fem.Function(V)
-            f.x.array[:] = c[i, j, s]
-            functions.append(f)
-    for f, name in zip(functions, _species_names(case), strict=True):
-        f.name = name
-    with FieldWriter(comm, out.file("fields.bp"), functions, moving_mesh=False) as writer:
-        writer.write(0.0)
-
-
-def composite_image(case: ChuteCase, c: np.ndarray) -> np.ndarray:
-    """RGB of fig. 2.4 (large blue, medium red, small yellow) for ``c[..., species]``; more than
-    three species are grouped into thirds of the size range."""
-    if case.sizes.size <= 3:
-        med = None if case.medium is None else c[..., case.medium]
-        return rgb_composite(c[..., case.large], med, c[..., case.small])
-    edges = np.quantile(case.sizes, [1 / 3, 2 / 3])
-    small = c[..., case.sizes <= edges[0]].sum(axis=-1)
-    large = c[..., case.sizes > edges[1]].sum(axis=-1)
-    return rgb_composite(large, 1.0 - small - large, small)
-
-
-def plot_composite(ax: Any, case: ChuteCase, sol: LayerSolution, *, contours: bool = True,
-                   labels: bool = True) -> None:
-    """Fig. 2.4(b)/2.8(d-f): mixed-colour composite with the c_i = 0.75 contours."""
-    rgb = composite_image(case, sol.c).transpose(1, 0, 2)
-    plot_field(ax, sol.x, sol.z, rgb, xlabel="x/L" if labels else "",
-               zlabel="z/delta" if labels else "")
-    if contours:
-        for i in range(case.sizes.size):
-            if np.ptp(sol.c[..., i]) > 0 and sol.c[..., i].max() > 0.75:
-                ax.contour(sol.x, sol.z, sol.c[..., i].T, levels=[0.75], colors="k",
-                           linewidths=0.8)
-
-
-def _write_figures(out: OutputDir, case: ChuteCase, sol: LayerSolution) -> None:
-    fig = new_figure(figsize=(6.0, 3.0))
-    ax = fig.add_subplot()
-    plot_composite(ax, case, sol)
-    ax.set_title(f"chute, Pe = {case.Pe:.3g}, {sol.path}")
-    out.save_figure("composite.png", fig)
-
-    stations = _stations(case.params)
-    fig = new_figure(figsize=(2.0 * len(stations), 3.0))
-    axes = fig.subplots(1, len(stations), sharey=True, squeeze=False)[0]
-    colours = {case.small: "tab:red", case.large: "tab:blue"}  # as in fig. 2.4(c)
-    if case.medium is not None:
-        colours[case.medium] = "gold"
-    for ax, xs in zip(axes, stations, strict=True):
-        k = int(np.argmin(np.abs(sol.x - xs)))
-        for i, a in enumerate(case.sizes):
-            ax.plot(sol.c[k, :, i], sol.z, color=colours.get(i), label=f"{a:g} mm")
-        ax.set_xlim(0, 1)
-        ax.set_title(f"x/L = {sol.x[k]:.2f}")
-        ax.set_xlabel("c")
-    axes[0].set_ylabel("z/delta")
-    axes[-1].legend(fontsize="small")
-    out.save_figure("profiles.png", fig)
-
-
-def _label(value: Any) -> str:
-    if isinstance(value, list | tuple):
-        return "(" + ", ".join(f"{v:g}" for v in value) + ")"
-    return f"{value:g}" if isinstance(value, int | float) else str(value)
-
-
-def sweep_figure(out: OutputDir, cases: list[dict], summaries: list[dict], *,
-                 comm: MPI.Comm) -> None:
-    """One PNG of every case's composite (figs. 2.5-2.7): a grid for two swept keys.
-
-    The first swept key runs down the rows (largest value on top), the second along the columns.
-    Cases whose (kappa_lm, kappa_ms) no 1-3 mm glass mixture realises are shaded (fig. 2.6).
-    """
-    if comm.rank != 0 or not cases:
-        return
-    keys = list(cases[0])
-    rows = list(dict.fromkeys(_label(c[keys[0]]) for c in cases))
-    cols = list(dict.fromkeys(_label(c[keys[-1]]) for c in cases)) if len(keys) > 1 else [""]
-    fig = new_figure(figsize=(1.6 * len(cols) + 1.0, 1.2 * len(rows) + 0.8))
-    axes = fig.subplots(len(rows), len(cols), squeeze=False, sharex=True, sharey=True)
-    for k, (case, summ) in enumerate(zip(cases, summaries, strict=True)):
-        r = len(rows) - 1 - rows.index(_label(case[keys[0]]))
-        col = cols.index(_label(case[keys[-1]])) if len(keys) > 1 else 0
-        ax = axes[r, col]
-        path = out.file(f"case_{k:03d}/field.npz")
-        if summ.get("status") != "complete" or not path.is_file():
-            ax.text(0.5, 0.5, "failed", ha="center", va="center", transform=ax.transAxes)
-            continue
-        data = np.load(path)
-        sp = summ["species"]
-        med = None if sp["medium"] is None else data["c"][..., sp["medium"]]
-        rgb = rgb_composite(data["c"][..., sp["large"]], med, data["c"][..., sp["small"]])
-        ax.pcolormesh(data["x"], data["z"], rgb.transpose(1, 0, 2), shading="nearest")
-        flow = summ["inputs"]["flow"]
-        if flow.get("kappa_lm") is not None and not kappa_accessible(flow["kappa_lm"],
-                                                                     flow["kappa_ms"]):
-            ax.fill_between([0, data["x"][-1]], 0, 1, color="0.5", alpha=0.6, lw=0)
-        ax.set_xticks([])
-        ax.set_yticks([])
-        if r == len(rows) - 1:
-            ax.set_xlabel(cols[col], fontsize="small")
-        if col == 0:
-            ax.set_ylabel(rows[rows.index(_label(case[keys[0]]))], fontsize="small")
-    fig.supylabel(keys[0])
-    if len(keys) > 1:
-        fig.supxlabel(keys[-1])
-    out.save_figure("sweep.png", fig)
-
-
-def _diagnostics(sol: LayerSolution) -> dict[str, Any]:
-    return {
-        "dofs": sol.dofs,
-        "picard_iterations_total": int(sum(sol.picard_iterations)),
-        "picard_iterations_max": int(max(sol.picard_iterations, default=0)),
-        "linear_iterations": sol.linear_iterations,
-        "conservation_error": sol.conservation_error,
-        "streamwise_flux_drift": float(np.abs(sol.streamwise_flux
-                                              - sol.streamwise_flux[0]).max()),
-        "min_c": sol.bounds[0], "max_c": sol.bounds[1],
-        "sum_c_drift": sol.sum_drift,
-        "cell_peclet": sol.cell_peclet,
-        **({"march": sol.march.as_dict()} if sol.march is not None else {}),
-    }
 
 
 def sizes(p: Params) -> list[Size]:
@@ -575,19 +369,19 @@ def run(config: Params, out: OutputDir, *, comm: MPI.Comm = MPI.COMM_WORLD, quie
             sols = solve(case, comm=comm, progress=bar)
         main = sols.get("march", sols.get("2d"))
         run.summary.set(path=config.numerics["path"],
-                        paths={k: _diagnostics(v) for k, v in sols.items()}, **_diagnostics(main))
+                        paths={k: diagnostics(v) for k, v in sols.items()}, **diagnostics(main))
         if len(sols) == 2:
             run.summary.set(march_vs_2d=path_difference(sols))
         outputs = config.outputs
         if outputs.profiles:
-            _write_profiles(out, case, main)
+            write_profiles(out, case, main)
         if outputs.fields:
             if comm.rank == 0:
                 np.savez(out.file("field.npz"), x=main.x, z=main.z, c=main.c,
                          sizes_mm=case.sizes)
-            _write_fields(out, case, main, comm)
+            write_fields(out, case, main, comm)
         if outputs.figures:
-            _write_figures(out, case, main)
+            write_figures(out, case, main)
         paths = list(sols.values())
         run.check_bounds(min(s.bounds[0] for s in paths), max(s.bounds[1] for s in paths),
                          hint="refine numerics.n_cells (march) or numerics.nx / nz (2-D)")

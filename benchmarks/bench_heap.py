@@ -31,7 +31,7 @@ import numpy as np
 from mpi4py import MPI
 
 from femseg.config import validate
-from femseg.scenes import heap
+from femseg.scenes import heap, heap_output
 
 SCENE = Path(__file__).resolve().parents[1] / "demos" / "heap_lognormal.toml"
 PARTS = ("march", "2d", "2d200", "species")
@@ -53,14 +53,14 @@ def curve(model, sol, x):
 
 def observables(model, sol, x):
     """The fig. 3.3 g-i curve and the fig. 3.4 pdfs of the three thirds, stacked."""
-    dist = heap.deposited_distributions(model, sol)
-    return curve(model, sol, x), np.array([dist[t] for t in heap.THIRDS])
+    dist = heap_output.deposited_distributions(model, sol)
+    return curve(model, sol, x), np.array([dist[t] for t in heap_output.THIRDS])
 
 
 def errors(model, sol, ref, x):
     """Max and RMS curve errors, and the max pdf error (relative to the feed pdf peak)."""
     c, pdf = observables(model, sol, x)
-    peak = heap.deposited_distributions(model, sol)["feed"].max()
+    peak = heap_output.deposited_distributions(model, sol)["feed"].max()
     d = np.abs(c - ref[0])
     return (float(d.max()), float(np.sqrt(np.mean(d**2))),
             float(np.abs(pdf - ref[1]).max() / peak))

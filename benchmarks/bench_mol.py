@@ -305,6 +305,7 @@ def inverted(args, say):
 def heap(args, say):
     from femseg.config import validate
     from femseg.scenes import heap as heap_scene
+    from femseg.scenes import heap_output
 
     raw = tomllib.loads((ROOT / "demos" / "heap_lognormal.toml").read_text())
     raw.pop("scene")
@@ -319,14 +320,14 @@ def heap(args, say):
         f"Pe = {model.Pe:.2f}")
     def observables(sol):
         mean = (sol.c_bottom @ model.a) / sol.c_bottom.sum(axis=1)
-        dist = heap_scene.deposited_distributions(model, sol)
-        return sol.x_bottom, mean, np.array([dist[t] for t in heap_scene.THIRDS])
+        dist = heap_output.deposited_distributions(model, sol)
+        return sol.x_bottom, mean, np.array([dist[t] for t in heap_output.THIRDS])
 
     ref_n = 400 if args.quick else 800
     (ref, t_ref) = cpu(lambda: heap_scene.march_heap(model, params(
         n_z=ref_n, scheme="esdirk4", tol=1e-8, dx=0.005).numerics), 1)
     rx, rmean, rpdf = observables(ref)
-    peak = heap_scene.deposited_distributions(model, ref)["feed"].max()
+    peak = heap_output.deposited_distributions(model, ref)["feed"].max()
     say(f"  reference: esdirk4, {ref_n} cells, tol 1e-8, dx <= 0.005: {t_ref:.1f} s")
 
     def errors(sol):

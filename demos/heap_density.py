@@ -31,7 +31,7 @@ from mpi4py import MPI
 
 from femseg.config import validate
 from femseg.output import OutputDir, new_figure, plot_field
-from femseg.scenes import heap
+from femseg.scenes import heap, heap_output
 
 HERE = Path(__file__).resolve().parent
 
@@ -75,7 +75,7 @@ def main() -> None:
         ax_bottom.set(xlabel="x~", ylabel="<rho> at z~ = -1 (kg/m^3)", title="fig. 3.8 d")
         psd = table(out.path / "deposited_march.csv")  # a, rho, weight, feed, thirds (per a~)
         ax_psd.plot(psd[:, 1], psd[:, 3] / rho0, "k-", label="feed")
-        for k, (third, colour) in enumerate(zip(heap.THIRDS, ("tab:red", "tab:blue",
+        for k, (third, colour) in enumerate(zip(heap_output.THIRDS, ("tab:red", "tab:blue",
                                                                "tab:green"))):
             ax_psd.plot(psd[:, 1], psd[:, 4 + k] / rho0, color=colour, label=third)
         ax_psd.set(xlabel="rho (kg/m^3)", ylabel="deposited pdf (m^3/kg)", title="fig. 3.9")

@@ -31,7 +31,7 @@ from mpi4py import MPI
 
 from femseg.config import validate
 from femseg.output import OutputDir, Summary, new_figure, plot_field
-from femseg.scenes import heap
+from femseg.scenes import heap, heap_output
 
 HERE = Path(__file__).resolve().parent
 CASES = ("uniform", "lognormal", "triangular")
@@ -90,7 +90,7 @@ def main() -> None:
             # columns: a~, diameter, weight, feed, upstream, midstream, downstream
             psd = table(top.path / name / "deposited_march.csv")
             axes[2, col].plot(psd[:, 0], psd[:, 3], "k-", label="feed")
-            for k, (third, colour) in enumerate(zip(heap.THIRDS,
+            for k, (third, colour) in enumerate(zip(heap_output.THIRDS,
                                                     ("tab:red", "tab:blue", "tab:green"))):
                 axes[2, col].plot(psd[:, 0], psd[:, 4 + k], color=colour, label=third)
             axes[2, col].set(xlabel="a~", ylabel="deposited pdf (fig. 3.4)")

@@ -12,7 +12,7 @@ from mpi4py import MPI
 from femseg.config import validate
 from femseg.errors import FemsegError
 from femseg.output import OutputDir
-from femseg.scenes import heap
+from femseg.scenes import heap, heap_output
 
 # nx_2d = 32: the thirds of the heap cut bottom facets (their integrals must still be exact).
 COARSE = {"n_z": 40, "dx": 1.0 / 32.0, "nx_2d": 32, "nz_2d": 30, "picard_tol": 1e-9}
@@ -87,17 +87,17 @@ def test_without_segregation_the_feed_is_an_exact_solution():
 
 def _path_difference(model, march, twod):
     """RMS and max difference of the bottom mean size between the two paths."""
-    m = np.interp(twod.x_bottom, march.x_bottom, heap._mean(model, march.c_bottom))
-    d = np.abs(m - heap._mean(model, twod.c_bottom))
+    m = np.interp(twod.x_bottom, march.x_bottom, heap_output._mean(model, march.c_bottom))
+    d = np.abs(m - heap_output._mean(model, twod.c_bottom))
     return np.sqrt(np.mean(d**2)), d.max()
 
 
 def test_marching_and_2d_agree_at_coarse_resolution(lognormal):
     model, march, twod = lognormal
-    spread = np.ptp(heap._mean(model, march.c_bottom))
+    spread = np.ptp(heap_output._mean(model, march.c_bottom))
     rms, worst = _path_difference(model, march, twod)
     assert rms < 0.06 * spread and worst < 0.15 * spread
-    assert heap.compare_paths(model, march, twod)["deposited_pdf_max_rel_diff"] < 0.08
+    assert heap_output.compare_paths(model, march, twod)["deposited_pdf_max_rel_diff"] < 0.08
 
 
 def test_path_difference_shrinks_with_refinement():
@@ -119,7 +119,8 @@ def test_marching_is_first_order_in_dx():
         p = _params(mixture={"d_alpha": 0.3}, numerics={"n_z": 40, "dx": dx, "scheme": "euler"})
         model = heap.build_model(p)
         sol = heap.march_heap(model, p.numerics)
-        return np.interp(np.linspace(0.1, 1.0, 10), sol.x_bottom, heap._mean(model, sol.c_bottom))
+        return np.interp(np.linspace(0.1, 1.0, 10), sol.x_bottom,
+                         heap_output._mean(model, sol.c_bottom))
 
     ref = bottom(1.0 / 640.0)
     errors = [np.abs(bottom(dx) - ref).max() for dx in (1.0 / 20.0, 1.0 / 40.0, 1.0 / 80.0)]
@@ -134,8 +135,8 @@ def test_crank_nicolson_marching_is_second_order_and_conservative():
         model = heap.build_model(p)
         sol = heap.march_heap(model, p.numerics)
         assert sol.budget_error().max() < 1e-12 and sol.stats["sum_drift"] < 1e-8
-        dist = heap.deposited_distributions(model, sol)
-        return np.array([dist[t] for t in heap.THIRDS])
+        dist = heap_output.deposited_distributions(model, sol)
+        return np.array([dist[t] for t in heap_output.THIRDS])
 
     ref = pdfs(1.0 / 320.0)
     errors = [np.abs(pdfs(dx) - ref).max() for dx in (1.0 / 20.0, 1.0 / 40.0, 1.0 / 80.0)]
@@ -146,9 +147,9 @@ def test_crank_nicolson_marching_is_second_order_and_conservative():
 def test_larger_particles_deposit_further_downstream(lognormal):
     model, march, twod = lognormal
     for sol in (march, twod):
-        means = heap._summarise(model, sol)["deposited_mean"]
+        means = heap_output._summarise(model, sol)["deposited_mean"]
         assert means["upstream"] < means["midstream"] < means["downstream"]
-        curve = heap._mean(model, sol.c_bottom)
+        curve = heap_output._mean(model, sol.c_bottom)
         start = int(np.argmin(curve))  # after the inlet transient the bottom mean only rises
         assert sol.x_bottom[start] < 0.5
         assert np.all(np.diff(curve[start:]) > 0.0)
@@ -162,9 +163,9 @@ def test_deposited_thirds_have_ordered_medians(lognormal):
     """
     model, march, twod = lognormal
     for sol in (march, twod):
-        dist = heap.deposited_distributions(model, sol)
+        dist = heap_output.deposited_distributions(model, sol)
         medians = [np.interp(0.5, np.cumsum(dist[t] * model.weights), model.a)
-                   for t in heap.THIRDS]
+                   for t in heap_output.THIRDS]
         assert medians[0] < medians[1] < medians[2]
 
 
@@ -172,15 +173,15 @@ def test_flux_weighted_deposits_reproduce_the_feed(lognormal):
     """Everything fed deposits (x_end = 1): sum_T share_T p_T = feed fractions."""
     model, march, twod = lognormal
     for sol in (march, twod):
-        dist = heap.deposited_distributions(model, sol)
-        mixed = sum(share * dist[t] for share, t in zip(dist["share"], heap.THIRDS))
+        dist = heap_output.deposited_distributions(model, sol)
+        mixed = sum(share * dist[t] for share, t in zip(dist["share"], heap_output.THIRDS))
         assert np.allclose(mixed, dist["feed"], rtol=1e-6, atol=0.0), sol.path
         assert np.isclose(np.dot(dist["feed"], model.weights), 1.0)
 
 
 def test_density_heavy_particles_deposit_upstream(density):
     model, sol = density
-    means = heap._summarise(model, sol)["deposited_mean"]
+    means = heap_output._summarise(model, sol)["deposited_mean"]
     assert means["upstream"] > means["midstream"] > means["downstream"]
     assert sol.budget_error().max() < 1e-12
     assert np.isclose(model.groups["d_bar_mm"], 3.0)
@@ -194,7 +195,7 @@ def test_gauss_species_rule_matches_midpoint_curve():
         p = _params(mixture=mixture, numerics={"n_z": 40, "dx": 0.05})
         model = heap.build_model(p)
         sol = heap.march_heap(model, p.numerics)  # adaptive steps: compare on one grid
-        curves.append(np.interp(x, sol.x_bottom, heap._mean(model, sol.c_bottom)))
+        curves.append(np.interp(x, sol.x_bottom, heap_output._mean(model, sol.c_bottom)))
     assert np.abs(curves[0] - curves[1]).max() / curves[0].mean() < 0.01
 
 

@@ -48,12 +48,8 @@ and ``sum_i c_i = 1`` is an exact discrete solution:
 
 Both refuse results outside ``[-1e-3, 1 + 1e-3]``, naming the resolution to raise.
 
-Outputs: ``summary.json`` (inputs, groups, per-species budgets, iterations, bounds, sum-c drift),
-``bottom_<path>.csv`` (mean property at the layer bottom vs x~, fig. 3.3 g-i / 3.8 d),
-``map_<path>.csv`` (mean a~ on the structured grid, fig. 3.3 d-f / 3.8 c),
-``deposited_<path>.csv`` (deposited distributions in the upstream, midstream and downstream
-thirds against the feed, per unit a~: fig. 3.4 / 3.9), ``map_<path>.png``, ``bottom.png``,
-``deposited.png`` and ``fields/heap_<path>.bp`` (ParaView).
+Outputs: ``summary.json`` (inputs, groups, per-species budgets, iterations, bounds, sum-c drift);
+the rest by :mod:`femseg.scenes.heap_output`.
 """
 
 from __future__ import annotations
@@ -68,7 +64,6 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from dolfinx import fem, mesh
 from mpi4py import MPI
 
 from femseg import groups
@@ -76,12 +71,16 @@ from femseg.config import OUTPUTS, TABLE, Field, Params, Section, register_schem
 from femseg.errors import FemsegError
 from femseg.kinematics.heap import HEAP_K_DEFAULT, BoundedHeapKinematics
 from femseg.mixture import Distribution, Mixture
-from femseg.output import FieldWriter, OutputDir, new_figure, plot_field
+from femseg.output import OutputDir
 from femseg.marching import SCHEMES
 from femseg.progress import Progress
 from femseg.scenes.base import SceneRun
+from femseg.scenes.heap_output import (
+    HeapSolution, _summarise, compare_paths, field_species_indices, layer_stats, sample_grids,
+    trace_thirds, write_comparison_figures, write_path_outputs,
+)
 from femseg.scenes.layer import (
-    COUPLINGS, LayerKinematics, LayerSolution, march_layer, solve_layer_2d,
+    COUPLINGS, LayerKinematics, march_layer, solve_layer_2d,
 )
 from femseg.scenes.mixture_input import discretise_feed, feed_distribution, mixture_section
 from femseg.segregation import DensitySegregation, SizeSegregation
@@ -91,16 +90,13 @@ __all__ = [
     "DIRECT_2D",
     "SCHEMA",
     "HeapModel",
-    "HeapSolution",
     "build_model",
-    "deposited_distributions",
     "layer_kinematics",
     "march_heap",
     "run",
     "solve_heap_2d",
 ]
 
-THIRDS = ("upstream", "midstream", "downstream")
 DIRECT_2D = {"ksp_type": "preonly", "pc_type": "lu", "pc_factor_mat_solver_type": "mumps"}
 """Default KSP of the 2-D path: GMRES with block-Jacobi/ILU stagnates on two ranks for this
 steady, x~-hyperbolic operator (no streamwise diffusion), and MUMPS is as fast serially."""
@@ -266,46 +262,6 @@ def build_model(config: Mapping[str, Any]) -> HeapModel:
                      Lambda=Lambda, Pe=Pe, groups=info)
 
 
-@dataclass(slots=True, kw_only=True)
-class HeapSolution:
-    """Result of one path.
-
-    Attributes:
-        path: ``"march"`` or ``"2d"``.
-        x_bottom: (m,) streamwise positions of the bottom samples.
-        c_bottom: (m, n) concentrations at the layer bottom.
-        deposited: (3, n) deposited volume per species in the thirds (dimensionless flux).
-        feed_flux, deposited_flux, end_flux: (n,) per-species budget terms.
-        grid_x, grid_z, grid_mean: structured samples of the mean property a~ (rank 0 only).
-        stats: iterations, dofs, bounds, sum drift, timings.
-        field_species: indices of the species written as fields.
-        grid_species: (nz+1, nx+1, len(field_species)) samples of those species (rank 0).
-    """
-
-    path: str
-    x_bottom: np.ndarray
-    c_bottom: np.ndarray
-    deposited: np.ndarray
-    feed_flux: np.ndarray
-    deposited_flux: np.ndarray
-    end_flux: np.ndarray
-    grid_x: np.ndarray
-    grid_z: np.ndarray
-    grid_mean: np.ndarray | None
-    grid_species: np.ndarray | None
-    field_species: tuple[int, ...]
-    stats: dict[str, Any]
-
-    def budget_error(self) -> np.ndarray:
-        """Per species |feed - deposited - end outflow| / feed."""
-        return np.abs(self.feed_flux - self.deposited_flux - self.end_flux) / np.maximum(
-            np.abs(self.feed_flux), 1e-300)
-
-
-def _field_species(n: int) -> tuple[int, ...]:
-    return tuple(sorted({0, n // 2, n - 1}))
-
-
 def layer_kinematics(model: HeapModel) -> LayerKinematics:
     """Eq. (E.3) as separable layer kinematics: ``u~ = (1 - x~) U(z~)``, ``w~ = W(z~)``, exact
     UFL expressions in the forms (so ``d(u~)/dx~ + d(w~)/dz~ = 0`` at every quadrature point and
@@ -325,29 +281,6 @@ def _layer_inputs(model: HeapModel, numerics: Params) -> dict[str, Any]:
                 picard=PicardOptions(tol=numerics.picard_tol, max_iterations=numerics.picard_max,
                                      relaxation=numerics.relaxation),
                 quadrature_degree=numerics.quadrature_degree)
-
-
-def _stats(sol: LayerSolution, n: int, t0: float) -> dict[str, Any]:
-    stats = {"dofs_per_species": sol.dofs, "dofs_total": sol.dofs * n,
-             "picard_iterations_total": int(sum(sol.picard_iterations)),
-             "picard_iterations_max": int(max(sol.picard_iterations, default=0)),
-             "linear_iterations": int(sol.linear_iterations),
-             "c_min": sol.bounds[0], "c_max": sol.bounds[1], "sum_drift": sol.sum_drift,
-             "cell_peclet": sol.cell_peclet, "solve_time_s": time.perf_counter() - t0}
-    if sol.march is not None:
-        stats["march"] = sol.march.as_dict()
-    return stats
-
-
-def _grids(model: HeapModel, x: np.ndarray, c: np.ndarray, x_grid: np.ndarray):
-    """Mean a~ and the field species on the structured grid (z, x) from profiles ``c[x, z, i]``
-    (PCHIP in x between the recorded stations of a march)."""
-    if not np.array_equal(x, x_grid):
-        from scipy.interpolate import PchipInterpolator  # a heavy import, needed only here
-
-        c = PchipInterpolator(x, c, axis=0)(x_grid)
-    mean = np.moveaxis(c @ model.a, 0, 1)
-    return mean, np.moveaxis(c[..., list(_field_species(model.n))], 0, 1)
 
 
 def march_heap(model: HeapModel, numerics: Params, *,
@@ -387,25 +320,13 @@ def march_heap(model: HeapModel, numerics: Params, *,
     third = np.searchsorted(x_end * np.array([1.0, 2.0]) / 3.0, sol.step_x[1:] - 1e-12 * x_end)
     deposited = np.array([sol.step_deposit[third == t].sum(axis=0) for t in range(3)])
     x_grid = np.linspace(0.0, x_end, numerics.n_z + 1)
-    mean, species = _grids(model, sol.x, sol.c, x_grid)
+    mean, species = sample_grids(model, sol.x, sol.c, x_grid)
     return HeapSolution(
         path="march", x_bottom=sol.x, c_bottom=sol.c[:, 0, :], deposited=deposited,
         feed_flux=sol.budget["inflow"], deposited_flux=deposited.sum(axis=0),
         end_flux=sol.budget["outflow"], grid_x=x_grid, grid_z=sol.z, grid_mean=mean,
-        grid_species=species, field_species=_field_species(model.n),
-        stats={**_stats(sol, model.n, t0), "stations": int(sol.march.steps)})
-
-
-def _trace_thirds(x: np.ndarray, flux: np.ndarray, x_end: float) -> np.ndarray:
-    """Exact integrals of the piecewise-linear (P1) bottom flux over the three thirds."""
-    edges = np.array([0.0, x_end / 3.0, 2.0 * x_end / 3.0, x_end])
-    fine = np.union1d(x, edges)
-    values = np.column_stack([np.interp(fine, x, f) for f in flux.T])
-    out = np.zeros((3, flux.shape[1]))
-    for t in range(3):
-        inside = (fine >= edges[t]) & (fine <= edges[t + 1])
-        out[t] = np.trapezoid(values[inside], fine[inside], axis=0)
-    return out
+        grid_species=species, field_species=field_species_indices(model.n),
+        stats={**layer_stats(sol, model.n, t0), "stations": int(sol.march.steps)})
 
 
 def solve_heap_2d(model: HeapModel, numerics: Params, *, comm: MPI.Comm) -> HeapSolution:
@@ -425,145 +346,14 @@ def solve_heap_2d(model: HeapModel, numerics: Params, *, comm: MPI.Comm) -> Heap
                          **_layer_inputs(model, numerics))
     c_bottom = sol.c[:, 0, :]
     outflow_speed = -float(model.kinematics.normal(np.array(-1.0)))  # (w~.n) at z~ = -1
-    mean, species = _grids(model, sol.x, sol.c, sol.x)
+    mean, species = sample_grids(model, sol.x, sol.c, sol.x)
     return HeapSolution(
         path="2d", x_bottom=sol.x, c_bottom=c_bottom,
-        deposited=_trace_thirds(sol.x, outflow_speed * c_bottom, numerics.x_end),
+        deposited=trace_thirds(sol.x, outflow_speed * c_bottom, numerics.x_end),
         feed_flux=sol.budget["inflow"], deposited_flux=sol.budget["deposited"],
         end_flux=sol.budget["outflow"], grid_x=sol.x, grid_z=sol.z, grid_mean=mean,
-        grid_species=species, field_species=_field_species(model.n),
-        stats=_stats(sol, model.n, t0))
-
-
-def deposited_distributions(model: HeapModel, sol: HeapSolution) -> dict[str, np.ndarray]:
-    """Deposited pdfs per unit a~ in the three thirds and the feed pdf (fig. 3.4 / 3.9).
-
-    The deposited volume fractions of a third are the flux-weighted bottom concentrations over
-    it, p_i = int_third c_i dx~ / sum_j int_third c_j dx~; dividing by the species' quadrature
-    weight gives the density per unit a~. Weighted by each third's share of the total deposit,
-    the three fraction vectors average to the feed fractions when x_end = 1 (conservation).
-    """
-    totals = sol.deposited.sum(axis=1)
-    out = {"feed": model.feed / model.weights}
-    for t, name in enumerate(THIRDS):
-        out[name] = sol.deposited[t] / totals[t] / model.weights
-    out["share"] = totals / totals.sum()
-    return out
-
-
-def _mean(model: HeapModel, c: np.ndarray) -> np.ndarray:
-    return (c @ model.a) / c.sum(axis=-1)
-
-
-def _summarise(model: HeapModel, sol: HeapSolution) -> dict[str, Any]:
-    err = sol.budget_error()
-    dist = deposited_distributions(model, sol)
-    third_means = [float(np.dot(dist[name] * model.weights, model.a)) for name in THIRDS]
-    return {
-        **sol.stats,
-        "budget": {"feed_flux": sol.feed_flux, "deposited_flux": sol.deposited_flux,
-                   "end_flux": sol.end_flux, "relative_error": err,
-                   "worst_relative_error": float(err.max())},
-        "deposited_share": dist["share"],
-        "deposited_mean": dict(zip(THIRDS, third_means)),
-        "bottom_mean_first_last": [float(_mean(model, sol.c_bottom[0])),
-                                   float(_mean(model, sol.c_bottom[-1]))],
-    }
-
-
-def compare_paths(model: HeapModel, march: HeapSolution, twod: HeapSolution) -> dict[str, float]:
-    """Max difference of the bottom mean property and of the deposited pdfs between paths."""
-    m = np.interp(twod.x_bottom, march.x_bottom, _mean(model, march.c_bottom))
-    d_m, d_2 = deposited_distributions(model, march), deposited_distributions(model, twod)
-    pdf_err = max(float(np.abs(d_m[t] - d_2[t]).max() / d_m["feed"].max()) for t in THIRDS)
-    return {"bottom_mean_max_abs_diff": float(np.abs(m - _mean(model, twod.c_bottom)).max()),
-            "deposited_pdf_max_rel_diff": pdf_err}
-
-
-# -- outputs -----------------------------------------------------------------------------------
-def _labels(model: HeapModel) -> tuple[str, float, str]:
-    if model.mixture.property == "size":
-        return "<a~>", model.mixture.d0, "a~ = d/d0"
-    return "<rho> (kg/m^3)", model.mixture.d0, "rho (kg/m^3)"
-
-
-def _write_path_outputs(model: HeapModel, sol: HeapSolution, out: OutputDir,
-                        outputs: Params) -> None:
-    label, ref, _ = _labels(model)
-    scale = 1.0 if model.mixture.property == "size" else ref
-    if outputs.profiles:
-        out.write_csv(f"bottom_{sol.path}.csv", ["x", "mean_a", "mean_value"],
-                      np.column_stack([sol.x_bottom, _mean(model, sol.c_bottom),
-                                       _mean(model, sol.c_bottom) * ref]))
-        if out.comm.rank == 0:
-            gx, gz = np.meshgrid(sol.grid_x, sol.grid_z)
-            out.write_csv(f"map_{sol.path}.csv", ["x", "z", "mean_a"],
-                          np.column_stack([gx.ravel(), gz.ravel(), sol.grid_mean.ravel()]))
-        dist = deposited_distributions(model, sol)
-        out.write_csv(f"deposited_{sol.path}.csv",
-                      ["a", "value", "weight", "feed", *THIRDS],
-                      np.column_stack([model.a, model.values, model.weights, dist["feed"],
-                                       *(dist[t] for t in THIRDS)]))
-    if outputs.figures and out.comm.rank == 0:
-        fig = new_figure(figsize=(6.0, 3.2))
-        plot_field(fig.add_subplot(), sol.grid_x, sol.grid_z, sol.grid_mean * scale,
-                   label=label, xlabel="x~", zlabel="z~", cmap="viridis")
-        out.save_figure(f"map_{sol.path}.png", fig)
-    if outputs.fields:
-        _write_fields(model, sol, out)
-
-
-def _write_fields(model: HeapModel, sol: HeapSolution, out: OutputDir) -> None:
-    """Mean property and the smallest/middle/largest species on a P1 grid of the square."""
-    comm = out.comm
-    nx, nz = sol.grid_x.size - 1, sol.grid_z.size - 1
-    x_end = float(sol.grid_x[-1])
-    msh = mesh.create_rectangle(comm, [[0.0, -1.0], [x_end, 0.0]], [nx, nz])
-    V = fem.functionspace(msh, ("Lagrange", 1))
-    grid = comm.bcast(None if comm.rank else np.concatenate(
-        [sol.grid_mean[..., None], sol.grid_species], axis=-1), root=0)
-    xz = V.tabulate_dof_coordinates()[:, :2]
-    i = np.rint(xz[:, 0] / x_end * nx).astype(int)
-    j = np.rint((xz[:, 1] + 1.0) * nz).astype(int)
-    if comm.rank == 0:
-        out.file("fields").mkdir(parents=True, exist_ok=True)
-    comm.barrier()
-    names = ["mean_property", *(f"c_{model.a[s]:.3f}" for s in sol.field_species)]
-    funcs = []
-    for col, name in enumerate(names):
-        f = fem.Function(V, name=name)
-        f.x.array[:] = grid[j, i, col]
-        funcs.append(f)
-    with FieldWriter(comm, out.file(f"fields/heap_{sol.path}.bp"), funcs,
-                     moving_mesh=False) as writer:
-        writer.write(0.0)
-
-
-def _write_comparison_figures(model: HeapModel, sols: list[HeapSolution], out: OutputDir) -> None:
-    if out.comm.rank != 0:
-        return
-    label, ref, xlabel = _labels(model)
-    scale = 1.0 if model.mixture.property == "size" else ref
-    fig = new_figure(figsize=(5.0, 3.2))
-    ax = fig.add_subplot()
-    for sol in sols:
-        ax.plot(sol.x_bottom, _mean(model, sol.c_bottom) * scale, label=sol.path)
-    ax.set_xlabel("x~")
-    ax.set_ylabel(f"{label} at z~ = -1")
-    ax.legend()
-    out.save_figure("bottom.png", fig)
-    fig = new_figure(figsize=(5.0, 3.2))
-    ax = fig.add_subplot()
-    sol = sols[0]
-    dist = deposited_distributions(model, sol)
-    x = model.a * scale
-    ax.plot(x, dist["feed"] / scale, "k-", label="feed")
-    for name, colour in zip(THIRDS, ("tab:red", "tab:blue", "tab:green")):
-        ax.plot(x, dist[name] / scale, color=colour, label=f"{name} ({sol.path})")
-    ax.set_xlabel(xlabel)
-    ax.set_ylabel("deposited pdf")
-    ax.legend()
-    out.save_figure("deposited.png", fig)
+        grid_species=species, field_species=field_species_indices(model.n),
+        stats=layer_stats(sol, model.n, t0))
 
 
 def _march_reporting(model: HeapModel, numerics: Params, run: SceneRun) -> HeapSolution:
@@ -608,11 +398,11 @@ def run(config: Mapping[str, Any], out: OutputDir, *, comm: MPI.Comm, quiet: boo
                 sol = solve_heap_2d(model, p.numerics, comm=comm)
             sols.append(sol)
             run.flush(force=True, **{path: _summarise(model, sol)})
-            _write_path_outputs(model, sol, out, p.outputs)
+            write_path_outputs(model, sol, out, p.outputs)
         if len(sols) == 2:
             run.summary["comparison"] = compare_paths(model, *sols)
         if p.outputs.figures:
-            _write_comparison_figures(model, sols, out)
+            write_comparison_figures(model, sols, out)
         worst = max(float(s.budget_error().max()) for s in sols)
         run.check_bounds(min(s.stats["c_min"] for s in sols), max(s.stats["c_max"] for s in sols),
                          hint="refine numerics.n_z (march) or numerics.nx_2d / nz_2d (2-D)")

@@ -33,7 +33,7 @@ from mpi4py import MPI
 
 from femseg.config import validate
 from femseg.output import OutputDir
-from femseg.scenes import tumbler
+from femseg.scenes import tumbler_problem
 from femseg.scenes.base import SceneRun
 from femseg.species import PicardOptions
 from femseg.timestepping import StepControl, TimeStepper
@@ -49,10 +49,11 @@ def main() -> None:
     comm = MPI.COMM_WORLD
     dt = 0.01
     width = 1.0 / args.species
-    p = validate({"mixture": {"d_alpha": width, "a_min": 0.5, "a_max": 1.5}}, tumbler.SCHEMA)
-    model = tumbler.build_model(p)
-    problem = tumbler.TumblerProblem(model, h_layer=args.h, h_bed=2 * args.h, dt=dt,
-                                     picard=PicardOptions(sweeps=1), comm=comm)
+    p = validate({"mixture": {"d_alpha": width, "a_min": 0.5, "a_max": 1.5}},
+                 tumbler_problem.SCHEMA)
+    model = tumbler_problem.build_model(p)
+    problem = tumbler_problem.TumblerProblem(model, h_layer=args.h, h_bed=2 * args.h, dt=dt,
+                                             picard=PicardOptions(sweeps=1), comm=comm)
     system = problem.system
     mass0 = problem.integrals.mass(problem.well_mixed())
     root = Path(tempfile.mkdtemp(prefix="bench-checks-") if comm.rank == 0 else "")

@@ -15,7 +15,7 @@ A step ``tolX`` (e.g. ``0.01:0.02:tol1e-3``) runs the adaptive controller (step 
 error estimate) to tolerance X from dt = 0.01 instead of a fixed step.
 
 ``--smearing H_LAYER:H_BED:DT[:SCHEME] ...`` measures only the one-rotation smearing of a steady
-banded pattern (:func:`femseg.scenes.tumbler.rotation_smearing`).
+banded pattern (:func:`femseg.scenes.tumbler_problem.rotation_smearing`).
 
 ``--quick [STEPS]`` times the 20-species rotation of the scene defaults (0.0075:0.0125:0.0075,
 Crank–Nicolson, one Picard sweep) for STEPS steps (default 84, a tenth of a rotation) and prints
@@ -39,7 +39,7 @@ import numpy as np
 from mpi4py import MPI
 
 from femseg.config import validate
-from femseg.scenes import tumbler
+from femseg.scenes import tumbler_output, tumbler_problem
 from femseg.species import PicardOptions
 from femseg.timestepping import StepControl, TimeStepper
 
@@ -64,14 +64,14 @@ def run_setting(case: str, setting: str, *, rotations: float, scheme: str, picar
     adaptive = step.startswith("tol")  # "tol1e-3": adaptive CN to RMS tolerance 1e-3
     tol = float(step[3:]) if adaptive else 1e-3
     dt = 0.01 if adaptive else float(step)
-    model = tumbler.build_model(validate({"mixture": CASES[case]}, tumbler.SCHEMA))
+    model = tumbler_problem.build_model(validate({"mixture": CASES[case]}, tumbler_problem.SCHEMA))
     comm = MPI.COMM_WORLD
     comm.barrier()
     start = time.perf_counter()
-    problem = tumbler.TumblerProblem(model, h_layer=h_layer, h_bed=h_bed, scheme=scheme, dt=dt,
-                                     supg_tau=supg_tau,
-                                     picard=PicardOptions(tol=picard_tol, sweeps=sweeps),
-                                     closure=closure, assembly=assembly)
+    problem = tumbler_problem.TumblerProblem(model, h_layer=h_layer, h_bed=h_bed, scheme=scheme,
+                                             dt=dt, supg_tau=supg_tau,
+                                             picard=PicardOptions(tol=picard_tol, sweeps=sweeps),
+                                             closure=closure, assembly=assembly)
     system = problem.system
     system.set_state(problem.well_mixed())
     mass0 = problem.integrals.mass(system.C)
@@ -82,10 +82,10 @@ def run_setting(case: str, setting: str, *, rotations: float, scheme: str, picar
     wall = time.perf_counter() - start
     mean = problem.mean_property(system.C_old)
     mass = problem.integrals.mass(system.C_old)
-    r, line = tumbler.radial_line(101, r_max=0.97)
+    r, line = tumbler_output.radial_line(101, r_max=0.97)
     return {
-        "cloud": tumbler.evaluate_at_points(mean, cloud()),
-        "line": tumbler.evaluate_at_points(mean, line),
+        "cloud": tumbler_output.evaluate_at_points(mean, cloud()),
+        "line": tumbler_output.evaluate_at_points(mean, line),
         "r": r,
         "wall_s": wall, "setup_s": setup, "dofs": problem.dofs, "cells": problem.cells,
         "species": model.n, "steps": stats["steps"], "picard": stats["picard"],
@@ -101,9 +101,10 @@ def smearing_table(settings: list[str], *, supg_tau: str) -> None:
     for setting in settings:
         h_layer, h_bed, dt, *scheme = setting.split(":")
         start = time.perf_counter()
-        value = tumbler.rotation_smearing(h_layer=float(h_layer), h_bed=float(h_bed),
-                                          dt=float(dt), scheme=scheme[0] if scheme else "cn",
-                                          supg_tau=supg_tau)
+        value = tumbler_problem.rotation_smearing(h_layer=float(h_layer), h_bed=float(h_bed),
+                                                  dt=float(dt),
+                                                  scheme=scheme[0] if scheme else "cn",
+                                                  supg_tau=supg_tau)
         rows.append((setting, value, time.perf_counter() - start))
     if MPI.COMM_WORLD.rank == 0:
         print(f"rotation smearing, SUPG tau {supg_tau}, {MPI.COMM_WORLD.size} rank(s)")
@@ -115,13 +116,14 @@ def smearing_table(settings: list[str], *, supg_tau: str) -> None:
 def quick(steps: int) -> None:
     """Print set-up and per-step wall times of the scene defaults on poly20 (slowest rank)."""
     comm = MPI.COMM_WORLD
-    model = tumbler.build_model(validate({"mixture": CASES["poly20"]}, tumbler.SCHEMA))
-    numerics = validate({}, tumbler.SCHEMA).numerics
+    model = tumbler_problem.build_model(validate({"mixture": CASES["poly20"]},
+                                                 tumbler_problem.SCHEMA))
+    numerics = validate({}, tumbler_problem.SCHEMA).numerics
     comm.barrier()
     start = time.perf_counter()
-    problem = tumbler.TumblerProblem(model, h_layer=numerics.h_layer, h_bed=numerics.h_bed,
-                                     dt=numerics.dt, supg_tau=numerics.supg_tau,
-                                     picard=PicardOptions(sweeps=numerics.picard_sweeps))
+    problem = tumbler_problem.TumblerProblem(model, h_layer=numerics.h_layer, h_bed=numerics.h_bed,
+                                             dt=numerics.dt, supg_tau=numerics.supg_tau,
+                                             picard=PicardOptions(sweeps=numerics.picard_sweeps))
     system = problem.system
     system.set_state(problem.well_mixed())
     comm.barrier()
@@ -141,7 +143,8 @@ def main() -> None:
     parser.add_argument("--case", choices=sorted(CASES), default="bidisperse")
     parser.add_argument("--reference", help="h_layer:h_bed:dt of the reference")
     parser.add_argument("--smearing", nargs="+", metavar="H_LAYER:H_BED:DT[:SCHEME]",
-                        help="only measure the rotation smearing (tumbler.rotation_smearing)")
+                        help="only measure the rotation smearing "
+                             "(tumbler_problem.rotation_smearing)")
     parser.add_argument("--quick", nargs="?", type=int, const=84, metavar="STEPS",
                         help="time STEPS steps of the 20-species scene defaults and exit")
     parser.add_argument("--settings", nargs="+", default=[])
@@ -152,7 +155,8 @@ def main() -> None:
     parser.add_argument("--picard-sweeps", type=int, default=0,
                         help="fixed Picard sweeps per step (0: iterate to --picard-tol)")
     parser.add_argument("--closure", choices=("all", "eliminate"), default="all")
-    parser.add_argument("--assembly", choices=tumbler.ASSEMBLY_MODES, default="precomputed",
+    parser.add_argument("--assembly", choices=tumbler_problem.ASSEMBLY_MODES,
+                        default="precomputed",
                         help="how species matrices are formed (the results agree; speed differs)")
     parser.add_argument("--save", default="/tmp/tumbler_bench")
     args = parser.parse_args()

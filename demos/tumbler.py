@@ -40,7 +40,7 @@ from mpi4py import MPI
 
 from femseg.config import validate
 from femseg.output import OutputDir
-from femseg.scenes import tumbler
+from femseg.scenes import tumbler, tumbler_problem
 from femseg.scenes.tumbler_output import rotation_text
 
 HERE = Path(__file__).parent
@@ -74,8 +74,8 @@ def main() -> None:
     comm = MPI.COMM_WORLD
 
     # 1. Validate the scene file and show the dimensionless groups of eq. (3.11).
-    params = validate(_read(Path(args.scene)), tumbler.SCHEMA)
-    model = tumbler.build_model(params)
+    params = validate(_read(Path(args.scene)), tumbler_problem.SCHEMA)
+    model = tumbler_problem.build_model(params)
     g = model.groups
     if comm.rank == 0:
         print(f"{model.n} species, eps = {g['eps']:.3f}, Fr = {g['froude']:.2e}, "

@@ -14,7 +14,7 @@ import scipy.sparse as sp
 from mpi4py import MPI
 
 from femseg.config import validate
-from femseg.scenes import tumbler
+from femseg.scenes import tumbler_problem
 from femseg.segregation_operator import SegregationOperator, distance2_colouring
 
 
@@ -33,10 +33,11 @@ def test_colouring_separates_nodes_within_distance_two():
 
 @pytest.mark.parametrize("supg_tau", ["steady", "transient"])
 def test_map_reproduces_the_assembled_segregation_term(supg_tau):
-    model = tumbler.build_model(validate({"mixture": {"distribution": "uniform",
-                                                      "d_alpha": 0.25}}, tumbler.SCHEMA))
-    problem = tumbler.TumblerProblem(model, h_layer=0.05, h_bed=0.1, dt=0.03, supg_tau=supg_tau,
-                                     assembly="split")
+    model = tumbler_problem.build_model(validate({"mixture": {"distribution": "uniform",
+                                                              "d_alpha": 0.25}},
+                                                 tumbler_problem.SCHEMA))
+    problem = tumbler_problem.TumblerProblem(model, h_layer=0.05, h_bed=0.1, dt=0.03,
+                                             supg_tau=supg_tau, assembly="split")
     system = problem.system
     solver = system._solver("cn")
     operator = SegregationOperator(solver.a, solver.a_update, system.data.seg)

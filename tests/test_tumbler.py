@@ -16,7 +16,7 @@ from femseg import timestepping
 from femseg.config import validate
 from femseg.errors import FemsegError, RunFailed, RunInterrupted
 from femseg.output import OutputDir
-from femseg.scenes import tumbler
+from femseg.scenes import tumbler, tumbler_output, tumbler_problem
 from femseg.species import PicardOptions
 from femseg.timestepping import StepControl, TimeStepper
 
@@ -25,20 +25,20 @@ BIDISPERSE = {"distribution": "discrete", "values": [0.5, 1.0]}
 
 
 def _model(**sections):
-    return tumbler.build_model(validate(sections, tumbler.SCHEMA))
+    return tumbler_problem.build_model(validate(sections, tumbler_problem.SCHEMA))
 
 
 def _problem(model, *, h_layer=0.05, h_bed=0.1, scheme="cn", dt=0.05):
-    return tumbler.TumblerProblem(model, h_layer=h_layer, h_bed=h_bed, scheme=scheme, dt=dt,
-                                  picard=PicardOptions(tol=1e-9))
+    return tumbler_problem.TumblerProblem(model, h_layer=h_layer, h_bed=h_bed, scheme=scheme, dt=dt,
+                                          picard=PicardOptions(tol=1e-9))
 
 
 def test_layer_bottom_on_the_radial_line():
     eps = 0.15
-    r = tumbler.layer_bottom_on_line(eps)
+    r = tumbler_output.layer_bottom_on_line(eps)
     x, z = r * math.cos(-math.pi / 4), r * math.sin(-math.pi / 4)
     assert z == pytest.approx(-eps * math.sqrt(1.0 - x**2), rel=1e-12)
-    _, points = tumbler.radial_line(5)
+    _, points = tumbler_output.radial_line(5)
     assert np.allclose(np.hypot(points[:, 0], points[:, 1]), np.linspace(0.0, 1.0, 5))
     assert np.allclose(points[:, 0], -points[:, 1])
 
@@ -48,11 +48,11 @@ def test_rmsd_counts_only_bed_points():
     a_model = 1.0 + r_model
     r_data = np.array([0.1, 0.5, 0.9])
     a_data = np.array([5.0, 1.5 + 0.3, 1.9 - 0.4])  # the layer point (r = 0.1) is ignored
-    assert tumbler.rmsd(r_model, a_model, r_data, a_data, r_min=0.2) == pytest.approx(
+    assert tumbler_output.rmsd(r_model, a_model, r_data, a_data, r_min=0.2) == pytest.approx(
         math.sqrt((0.3**2 + 0.4**2) / 2)
     )
     with pytest.raises(FemsegError, match="data.r"):
-        tumbler.rmsd(r_model, a_model, r_data, a_data, r_min=0.95)
+        tumbler_output.rmsd(r_model, a_model, r_data, a_data, r_min=0.95)
 
 
 def test_velocity_is_discretely_divergence_free_and_matches_F5():
@@ -66,7 +66,7 @@ def test_velocity_is_discretely_divergence_free_and_matches_F5():
     assert problem.comm.allreduce(local, op=MPI.MAX) < 1e-13
     # psi jumps by the layer flux (1 - eps^2)/2 between the surface and the layer tip (0, -eps)
     points = np.array([[0.0, -kin.eps, 0.0], [0.0, -0.6, 0.0], [0.3, -0.05, 0.0]])
-    psi = tumbler.evaluate_at_points(problem.psi, points)
+    psi = tumbler_output.evaluate_at_points(problem.psi, points)
     assert psi[0] == pytest.approx(-0.5 * (1.0 - kin.eps**2), rel=1e-12)
     assert psi[1] == pytest.approx(0.5 * (0.6**2 - 1.0), rel=1e-12)  # bed: exact quadratic
     exact = kin.layer_shear * (0.5 * 0.05**2 - kin.layer_thickness(0.3) * 0.05)
@@ -77,10 +77,10 @@ def test_evaluate_at_points_is_exact_for_linear_data():
     problem = _problem(_model(mixture=BIDISPERSE))
     f = fem.Function(problem.V)
     f.interpolate(lambda x: 2.0 * x[0] - 3.0 * x[1] + 0.5)
-    r, points = tumbler.radial_line(17, r_max=0.99)
-    values = tumbler.evaluate_at_points(f, points)
+    r, points = tumbler_output.radial_line(17, r_max=0.99)
+    values = tumbler_output.evaluate_at_points(f, points)
     assert np.allclose(values, 2.0 * points[:, 0] - 3.0 * points[:, 1] + 0.5, atol=1e-12)
-    outside = tumbler.evaluate_at_points(f, np.array([[0.0, 0.5, 0.0]]))
+    outside = tumbler_output.evaluate_at_points(f, np.array([[0.0, 0.5, 0.0]]))
     assert np.isnan(outside[0])
 
 
@@ -106,9 +106,9 @@ def test_precomputed_split_and_whole_assembly_agree(supg_tau):
     """Three assembly paths of the same discrete problem give the same state to 1e-9."""
     model = _model(mixture={"distribution": "uniform", "d_alpha": 0.25})
     states = []
-    for assembly in tumbler.ASSEMBLY_MODES:
-        problem = tumbler.TumblerProblem(model, **COARSE, dt=0.05, supg_tau=supg_tau,
-                                         assembly=assembly, picard=PicardOptions(tol=1e-11))
+    for assembly in tumbler_problem.ASSEMBLY_MODES:
+        problem = tumbler_problem.TumblerProblem(model, **COARSE, dt=0.05, supg_tau=supg_tau,
+                                                 assembly=assembly, picard=PicardOptions(tol=1e-11))
         system = problem.system
         system.set_state(problem.well_mixed())
         TimeStepper(system, StepControl(scheme="cn", dt=0.05)).run(0.5)
@@ -130,8 +130,8 @@ def test_one_picard_sweep_is_second_order_and_conservative():
     results = {}
     for dt in (0.04, 0.02):
         for sweeps in (None, 1):
-            problem = tumbler.TumblerProblem(model, **COARSE, dt=dt, supg_tau="steady",
-                                             picard=PicardOptions(tol=1e-11, sweeps=sweeps))
+            problem = tumbler_problem.TumblerProblem(model, **COARSE, dt=dt, supg_tau="steady",
+                                                     picard=PicardOptions(tol=1e-11, sweeps=sweeps))
             system = problem.system
             system.set_state(problem.well_mixed())
             mass0 = problem.integrals.mass(system.C)
@@ -150,8 +150,8 @@ def test_one_picard_sweep_is_second_order_and_conservative():
 
 
 def test_rotation_smearing_decreases_with_mesh_size():
-    coarse = tumbler.rotation_smearing(h_layer=0.05, h_bed=0.1, dt=0.1)
-    fine = tumbler.rotation_smearing(h_layer=0.025, h_bed=0.05, dt=0.05)
+    coarse = tumbler_problem.rotation_smearing(h_layer=0.05, h_bed=0.1, dt=0.1)
+    fine = tumbler_problem.rotation_smearing(h_layer=0.025, h_bed=0.05, dt=0.05)
     # measured 0.212 -> 0.042 (rate ~2.3; the step hardly matters for this steady pattern);
     # the default settings (h = 0.01, dt = 0.001): see benchmarks/results/tumbler.md
     assert fine < 0.3 * coarse
@@ -160,10 +160,10 @@ def test_rotation_smearing_decreases_with_mesh_size():
 
 def test_rotation_smearing_at_the_default_settings():
     """The scene defaults smear a steady pattern by 0.20 % per rotation (BENCHMARKS.md)."""
-    numerics = validate({}, tumbler.SCHEMA).numerics
-    smearing = tumbler.rotation_smearing(h_layer=numerics.h_layer, h_bed=numerics.h_bed,
-                                         dt=numerics.dt, scheme=numerics.scheme,
-                                         supg_tau=numerics.supg_tau)
+    numerics = validate({}, tumbler_problem.SCHEMA).numerics
+    smearing = tumbler_problem.rotation_smearing(h_layer=numerics.h_layer, h_bed=numerics.h_bed,
+                                                 dt=numerics.dt, scheme=numerics.scheme,
+                                                 supg_tau=numerics.supg_tau)
     assert smearing < 0.003
 
 
@@ -317,8 +317,8 @@ def test_one_sweep_scene_iterates_its_start_up(mpi_tmp_path):
     comm = MPI.COMM_WORLD
     mix = {"distribution": "discrete", "values": [0.5, 1.0]}
     numerics = {"h_layer": 0.025, "h_bed": 0.05, "dt": 0.02}
-    problem = tumbler.TumblerProblem(_model(mixture=mix), **numerics,
-                                     picard=PicardOptions(sweeps=1))
+    problem = tumbler_problem.TumblerProblem(_model(mixture=mix), **numerics,
+                                             picard=PicardOptions(sweeps=1))
     system = problem.system
     system.set_state(problem.well_mixed())
     drift = []

@@ -177,7 +177,7 @@ def _labels(model: HeapModel) -> tuple[str, float, str]:
 
 
 def write_path_outputs(model: HeapModel, sol: HeapSolution, out: OutputDir,
-                        outputs: Params) -> None:
+                       outputs: Params) -> None:
     label, ref, _ = _labels(model)
     scale = 1.0 if model.mixture.property == "size" else ref
     if outputs.profiles:

@@ -271,7 +271,7 @@ class MovingProblem:
         self._move = move
         self.flux_groups = {k: tuple(v) for k, v in (flux_groups or {}).items()}
         self.remesh_policy = remesh
-        self.pre_transfer_bounds: tuple[float, float] | None = None
+        self.pre_transfer_bounds: tuple[float, float, float] | None = None
         self.recipe: dict[str, Any] = dict(recipe or {})
         self._restarted = False
         self._pending: tuple[float, float, str] | None = None
@@ -369,11 +369,12 @@ class MovingProblem:
         if final and policy is not None and policy.needed(self.domain):
             self._remesh(policy, t_new)
 
-    def take_pre_transfer_bounds(self) -> tuple[float, float] | None:
-        """The (min, max) of c just before the last remesh's transfer, once (then None).
+    def take_pre_transfer_bounds(self) -> tuple[float, float, float] | None:
+        """``(min, max, sum drift)`` of c just before the last remesh's transfer, once (then None).
 
-        The transfer's volume restoration clips negative values, so a bounds check that reads
-        only the field after a step with a remesh would not see an undershoot of that step.
+        The transfer's volume restoration clips negative values and renormalises sum c = 1, so a
+        bounds or sum check that reads only the field after a step with a remesh would not see
+        what that step left.
         """
         bounds, self.pre_transfer_bounds = self.pre_transfer_bounds, None
         return bounds
@@ -385,7 +386,8 @@ class MovingProblem:
         before = self.volumes()
         # the transfer's volume restoration clips negative values: what the step left is
         # recorded first, so a bounds check sees it (not only the clipped field)
-        self.pre_transfer_bounds = old_system.bounds(old_system.C_old)
+        self.pre_transfer_bounds = (*old_system.bounds(old_system.C_old),
+                                    old_system.sum_drift(old_system.C_old))
         C_new, report = transfer(old_domain, new_domain, old_system.C_old,
                                  restore_volume=policy.restore_volume, spaces=(old_system.V, None))
         self.recipe = dict(recipe)
@@ -400,7 +402,8 @@ class MovingProblem:
                 "relative_volume_defect": ((after - before) / np.maximum(np.abs(before), 1e-300)
                                            ).tolist(),
                 "sum_drift": self._system.sum_drift(),
-                "c_range_before": list(self.pre_transfer_bounds),
+                "c_range_before": list(self.pre_transfer_bounds[:2]),
+                "sum_drift_before": self.pre_transfer_bounds[2],
                 **{k: v for k, v in report.items()
                                                           if isinstance(v, int | float | str)}})
         self._restarted = True

@@ -310,7 +310,7 @@ HOPPER_CASES = {
                                                   "initial.file": "/no/such/state.npz"},
                                          field="initial.file", allowed="state_"),
     "hopper-heights-above-the-fill": Case(
-        HOPPER, {"run.heights": [5000.0]}, field="run.heights[0]", allowed="mm"),
+        HOPPER, {"run.heights": [5000.0]}, field="run.heights[0]", allowed="0 < height <"),
     "hopper-unknown-key": Case(HOPPER, {"numerics.h_cell": 5.0}, allowed="h_layer"),
     "hopper-supg-unknown": Case(HOPPER, {"numerics.supg": "full"}, allowed="bulk"),
 }
@@ -391,6 +391,10 @@ MODULATED_CASES = {
     "wedge-dt-negative": Case(WEDGE, {"wedge.dt": -0.01}, allowed=POS),
     "wedge-times-empty": Case(WEDGE, {"wedge.times": []}, allowed="non-empty"),
     "wedge-nx-two": Case(WEDGE, {"wedge.nx": 2}, allowed="[4, 20000]"),
+    "wedge-scheme-unknown": Case(WEDGE, {"wedge.scheme": "bdf2"}, allowed="euler"),
+    "wedge-bed-upwind-negative": Case(WEDGE, {"wedge.bed_upwind": -1.0}, allowed="[0, 10]"),
+    "wedge-layer-model-dt": Case(WEDGE, {"numerics.dt": 0.01}, allowed="wedge.dt"),
+    "wedge-bounds-relaxed": Case(WEDGE, {"numerics.bounds_tol": 0.01}, allowed="0.001"),
     "wedge-bump-zero": Case(WEDGE, {"wedge.layer_bump": 0.0}, allowed="(0, 1]"),
     "wedge-grid-huge": Case(WEDGE, {"wedge.nx": 20000, "wedge.n_bed": 1000}, field="wedge.nx",
                             allowed=GUARD),

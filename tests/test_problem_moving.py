@@ -145,10 +145,11 @@ def test_an_undershoot_clipped_by_the_volume_restoration_is_still_reported():
     problem.system.set_state(C)
     problem.start_ledger()
     TimeStepper(problem, StepControl(scheme="euler", dt=DT)).run(DT)
-    lo_before, _ = problem.take_pre_transfer_bounds()
+    lo_before, _, drift_before = problem.take_pre_transfer_bounds()
     lo_after, _ = problem.system.bounds(problem.system.C_old)
     assert lo_before < -0.005 and lo_after >= 0.0, (lo_before, lo_after)  # reported, clipped
     assert problem.ledger.remeshes[0]["c_range_before"][0] == pytest.approx(lo_before)
+    assert drift_before < 1e-12 and problem.ledger.remeshes[0]["sum_drift_before"] == drift_before
     assert problem.take_pre_transfer_bounds() is None  # taken once
 
 

@@ -589,13 +589,14 @@ class WedgeKinematics:
         k: velocity profile constant.
         diffusivity: D in the layer (mm^2/s).
         bed_diffusivity: D in the bed (mm^2/s; default 0, the static deposit).
-        bed_upwind: beta of the bed's upwind diffusivity D_up (0: none; 1: first-order upwind).
+        bed_upwind: beta of the bed's upwind diffusivity D_up (0: none; 1, the default:
+            first-order upwind, as the scene's ``wedge.bed_upwind``).
     """
 
     diffusion = "normal"
 
     def __init__(self, flux, geometry, *, k: float = HEAP_K_DEFAULT, diffusivity: float,
-                 bed_diffusivity: float = 0.0, bed_upwind: float = 0.0) -> None:
+                 bed_diffusivity: float = 0.0, bed_upwind: float = 1.0) -> None:
         self.flux = flux
         self.geometry = geometry
         self.k = float(k)

@@ -1014,10 +1014,11 @@ def run(config: Mapping[str, Any], out: OutputDir, *, comm: MPI.Comm, quiet: boo
                                      "outflow": ledger.outflow["outlet"].tolist()})
             C = sim.system.C_old
             lo, hi = sim.system.bounds(C)
+            drift = sim.system.sum_drift(C)
             before = sim.problem.take_pre_transfer_bounds()  # a remesh clips: see it first
             if before is not None:
                 lo, hi = min(lo, before[0]), max(hi, before[1])
-            state.update(sum_drift=max(state["sum_drift"], sim.system.sum_drift(C)),
+            state.update(sum_drift=max(state["sum_drift"], drift),
                          c_min=min(state["c_min"], lo), c_max=max(state["c_max"], hi))
             bar.update(t=f"{stepper.t:.3f}")
 

@@ -94,9 +94,10 @@ with its composition c_in. The bed is static while its nodes move with the inter
 deposit moves through the band's rows relative to the mesh; the bed gets the vertical
 diffusivity of first-order upwinding for that motion (``wedge.bed_upwind``, see
 :class:`~femseg.kinematics.modulated.WedgeKinematics`). Measured at fig. 4.6's resolution
-(BENCHMARKS.md): without it the bed leaves [0, 1] by 0.10; CN rings at the moving front (-0.02 in
-the layer) where Euler stays bounded and differs from CN by 1e-2, a tenth of the spatial error;
-24 layer rows leave a 5e-3 undershoot in the q2 surface boundary layer, 48 rows do not.
+(BENCHMARKS.md): without it (CN, 24 layer rows) the bed left [0, 1] by 0.10; CN rings at the
+moving front (-0.0047 in the layer at 48 rows, -0.02 at 24) where Euler stays bounded and differs
+from CN by 1e-2, a tenth of the spatial error; 24 layer rows leave a 5e-3 undershoot in the q2
+surface boundary layer, 48 rows do not.
 """
 
 from __future__ import annotations
@@ -265,8 +266,8 @@ SCHEMA = Section(
         Field("dt", float, default=0.005, units="s", lo=0.0, lo_open=True, doc="time step"),
         Field("scheme", str, default="euler", choices=("euler", "cn"),
               doc="backward Euler, or Crank-Nicolson on the midpoint configuration (CN rings at "
-                  "the moving front: -0.02 at fig. 4.6's resolution; Euler's time error there is "
-                  "1e-2 against a spatial error of 1e-1)"),
+                  "the moving front: -0.0047 at fig. 4.6's 48 layer rows, -0.02 at 24; Euler's "
+                  "time error there is 1e-2 against a spatial error of 1e-1)"),
         Field("alpha_1", float, default=25.0, units="deg", lo=0.0, hi=80.0, lo_open=True,
               doc="mean surface angle of the q1 heap (reported; with alpha_w it sets C)"),
         Field("alpha_w", float, required=False, units="deg", lo=0.0, hi=80.0, lo_open=True,

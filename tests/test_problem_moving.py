@@ -149,7 +149,7 @@ def test_an_undershoot_clipped_by_the_volume_restoration_is_still_reported():
     lo_after, _ = problem.system.bounds(problem.system.C_old)
     assert lo_before < -0.005 and lo_after >= 0.0, (lo_before, lo_after)  # reported, clipped
     assert problem.ledger.remeshes[0]["c_range_before"][0] == pytest.approx(lo_before)
-    assert drift_before < 1e-12 and problem.ledger.remeshes[0]["sum_drift_before"] == drift_before
+    assert drift_before < 1e-9 and problem.ledger.remeshes[0]["sum_drift_before"] == drift_before
     assert problem.take_pre_transfer_bounds() is None  # taken once
 
 

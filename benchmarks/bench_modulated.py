@@ -33,7 +33,6 @@ from mpi4py import MPI
 from scipy.interpolate import LinearNDInterpolator
 
 from femseg.config import validate
-from femseg.errors import RunFailed
 from femseg.output import OutputDir
 from femseg.scenes import modulated_heap as mh
 
@@ -51,11 +50,8 @@ NO_FILES = {"fields": False, "figures": False, "profiles": True}
 def _run(raw: dict, root: Path, name: str) -> tuple[dict, Path]:
     comm = MPI.COMM_WORLD
     out = OutputDir.create(root / name, overwrite=True, comm=comm)
-    try:
-        summary = mh.run(validate(raw, mh.SCHEMA), out, comm=comm, quiet=True)
-    except RunFailed:  # a failed check keeps its summary and outputs: measured all the same
-        summary = json.loads((out.path / "summary.json").read_text())
-    return summary, out.path
+    # a failed check keeps its summary and outputs: measured all the same
+    return mh.run_recorded(validate(raw, mh.SCHEMA), out, comm=comm), out.path
 
 
 def fig42(root: Path) -> list[dict]:

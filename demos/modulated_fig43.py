@@ -58,7 +58,6 @@ import numpy as np
 from mpi4py import MPI
 
 from femseg.config import validate
-from femseg.errors import RunFailed
 from femseg.output import OutputDir, new_figure
 from femseg.scenes import modulated_heap as mh
 
@@ -107,15 +106,6 @@ def evidence(out: Path, summary: dict) -> dict:
     return res
 
 
-def run_case(raw: dict, out: OutputDir, comm: MPI.Comm) -> dict:
-    """One scene run; a run that fails its checks returns its recorded (failed) summary."""
-    try:
-        return mh.run(validate(raw, mh.SCHEMA), out, comm=comm, quiet=True)
-    except RunFailed:
-        comm.barrier()
-        return json.loads((out.path / "summary.json").read_text())
-
-
 def plot(root: Path, readings: list[str], images: dict, table: dict, unit: str) -> None:
     """The stratified heaps, one row per reading, one column per tau, with the colour key."""
     fig = new_figure(figsize=(10.0, 2.6 * len(readings) + 0.4))
@@ -158,7 +148,7 @@ def main() -> None:
             name = f"{reading}_tau{tau:g}"
             out = OutputDir.create(root / name, overwrite=True, comm=comm)
             raw = case(reading, tau, cycles, ci, nx=args.nx, nz=args.nz, dt=args.dt)
-            summary = run_case(raw, out, comm)
+            summary = mh.run_recorded(validate(raw, mh.SCHEMA), out, comm=comm)
             if summary["status"] != "complete":
                 failed.append(f"{name} ({', '.join(summary.get('failed_checks', []))})")
             unit = summary.get("height_unit", unit)

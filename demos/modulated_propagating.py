@@ -43,7 +43,6 @@ import numpy as np
 from mpi4py import MPI
 
 from femseg.config import validate
-from femseg.errors import RunFailed
 from femseg.output import OutputDir, new_figure
 from femseg.scenes import modulated_heap as mh
 
@@ -61,15 +60,6 @@ def scene(model: str, cycles: int, ci: bool) -> dict:
     }
 
 
-def run_model(raw: dict, out: OutputDir, comm: MPI.Comm) -> dict:
-    """One scene run; a run that fails its checks returns its recorded (failed) summary."""
-    try:
-        return mh.run(validate(raw, mh.SCHEMA), out, comm=comm, quiet=True)
-    except RunFailed:
-        comm.barrier()
-        return json.loads((out.path / "summary.json").read_text())
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", default="runs/modulated_propagating")
@@ -82,7 +72,7 @@ def main() -> None:
     result, images = {}, {}
     for model in ("switching", "propagating"):
         out = OutputDir.create(root / model, overwrite=True, comm=comm)
-        summary = run_model(scene(model, cycles, ci), out, comm)
+        summary = mh.run_recorded(validate(scene(model, cycles, ci), mh.SCHEMA), out, comm=comm)
         pen = summary["interpenetration"]
         result[model] = {
             "delta_H_mm": summary["layer_spacing"]["mean"],

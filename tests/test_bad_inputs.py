@@ -9,7 +9,7 @@ choices, no traceback and no NumPy reprs, and no output directory left behind.
 The cases must fail in set-up: :meth:`SceneRun.start` is replaced by one that refuses with the
 field ``accepted``, so a case the scene accepts fails its assertions at once instead of running
 the demo (and a mesh too large for the machine never gets allocated: the resource guard refuses
-it first, naming the key). A case may carry a strict xfail with its reason (none does now).
+it first, naming the key).
 """
 
 import dolfinx_solver  # noqa: F401  (must precede dolfinx)
@@ -102,15 +102,14 @@ class Case:
     def __init__(self, demo: str | None, changes: dict[str, Any] | None = None, *,
                  field: str | None = None, allowed: str | tuple[str, ...] = "",
                  text: str | None = None,
-                 argv: list[str] | None = None, command: str = "run", xfail: str = "",
+                 argv: list[str] | None = None, command: str = "run",
                  cwd_root: bool = False) -> None:
         self.demo, self.changes, self.text, self.argv = demo, changes or {}, text, argv
         self.field = field if field is not None else next(iter(self.changes))
-        self.allowed, self.command, self.xfail, self.cwd_root = allowed, command, xfail, cwd_root
+        self.allowed, self.command, self.cwd_root = allowed, command, cwd_root
 
     def param(self, name: str):
-        marks = [pytest.mark.xfail(strict=True, reason=self.xfail)] if self.xfail else []
-        return pytest.param(self, id=name, marks=marks)
+        return pytest.param(self, id=name)
 
 
 POS = "(0, inf)"

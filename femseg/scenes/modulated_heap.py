@@ -104,6 +104,7 @@ from __future__ import annotations
 
 import dolfinx_solver  # noqa: F401  (must precede dolfinx)
 
+import json
 import math
 import time
 from collections.abc import Mapping, Sequence
@@ -123,7 +124,7 @@ from femseg.config import (
     OUTPUTS, Field, Params, Section, defaulted_keys, key_path, register_schema, validate,
 )
 from femseg.domain import Domain, rectangle_domain
-from femseg.errors import FemsegError
+from femseg.errors import FemsegError, RunFailed
 from femseg.forms.transport import SpeciesData, TransportTerms, species_step_form
 from femseg.kinematics.base import StreamFunctionFlow
 from femseg.kinematics.heap import HEAP_K_DEFAULT
@@ -1579,6 +1580,19 @@ def run(config: Mapping[str, Any], out: OutputDir, *, comm: MPI.Comm, quiet: boo
             run_.check(name, value=c["value"], limit=c["limit"], ok=c["ok"], hint=c["hint"])
         run_.complete(run_time_s=time.perf_counter() - start, **result)
     return run_.data
+
+
+def run_recorded(config: Mapping[str, Any], out: OutputDir, *, comm: MPI.Comm) -> dict[str, Any]:
+    """:func:`run` (quiet), but a run that fails its checks returns its recorded summary.
+
+    For scripts that tabulate several runs (demos, benchmarks): the failed run's outputs and
+    ``summary.json`` (status ``"failed"``, the failed checks named) are kept by :func:`run`.
+    """
+    try:
+        return run(config, out, comm=comm, quiet=True)
+    except RunFailed:
+        comm.barrier()
+        return json.loads((out.path / "summary.json").read_text())
 
 
 def _run_layer(p: Params, model: ModulatedModel, setup: _Setup, out: OutputDir, run_, *,

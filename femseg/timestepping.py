@@ -178,7 +178,9 @@ class TimeStepper:
 
     Args:
         problem: the problem, or a species system (wrapped in a fixed-mesh problem); the
-            system's ``dt`` Constant is set before every solve.
+            system's ``dt`` Constant is set before every solve. A problem with a method
+            ``step_scheme(t, h, scheme) -> scheme`` chooses the scheme of each step from the
+            control's (the hopper: backward Euler where the mesh collapses cells).
         control: step selection.
         checkpoint: checkpoint policy, or ``None`` for no checkpoints.
         state_getter: returns the caller's extra ``(arrays, meta)`` to store in a checkpoint
@@ -196,6 +198,7 @@ class TimeStepper:
         state_setter: StateSetter | None = None,
     ) -> None:
         self.problem = FixedProblem(problem) if isinstance(problem, SpeciesSystem) else problem
+        self._step_scheme = getattr(self.problem, "step_scheme", None)
         if self.problem.system.dt is None:
             raise FemsegError("scheme", "the species system has no dt Constant",
                               "a transient system")
@@ -226,6 +229,8 @@ class TimeStepper:
     # -- stepping -------------------------------------------------------------------------------
     def _solve(self, t: float, h: float, scheme: str) -> None:
         clock = self.clock
+        if self._step_scheme is not None:
+            scheme = self._step_scheme(t, h, scheme)
         self.problem.prepare(t, h, scheme)
         system = self.system
         guess = None

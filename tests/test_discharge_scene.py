@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 from mpi4py import MPI
 
+from femseg.config import validate
 from femseg.errors import FemsegError
 from femseg.output import OutputDir, atomic_write_bytes
 from femseg.scenes import hopper
@@ -110,3 +111,40 @@ def test_initial_state_from_a_file(mpi_tmp_path):
     initial = np.asarray(s["budget"]["initial"])
     assert initial[0] == pytest.approx(moment / 0.2, rel=1e-10)
     assert initial.sum() == pytest.approx(g.half_volume, rel=1e-12)
+
+
+def test_corner_window_builds_no_sliver_and_steps_backward_euler(mpi_tmp_path, monkeypatch):
+    """Up to the switch the cells between the surface's corner and the wall kink collapse. No
+    mesh is built with the corner less than ``kink_gap`` above the kink but above it (a sliver:
+    fig. 5.7's fill had a quality remesh 0.065 mm above, and the collapsing step left c = -0.30),
+    one is built as the corner enters that window, and the steps from h_layer above the kink to
+    the switch are backward Euler (Crank-Nicolson rang there: c = -0.087 in fig. 5.7's fill with
+    the window's remesh alone; here a sum-c drift of 2.9e-3 with Euler in the window only)."""
+    comm = MPI.COMM_WORLD
+    built, schemes = [], []
+    build, step_scheme = hopper.HopperDischarge.build, hopper.HopperDischarge.step_scheme
+
+    def recording_build(self, recipe, generation):
+        built.append(float(recipe["z_c"]))
+        return build(self, recipe, generation)
+
+    def recording_scheme(self, t, h, scheme):
+        schemes.append((t, h, step_scheme(self, t, h, scheme)))
+        return schemes[-1][2]
+
+    monkeypatch.setattr(hopper.HopperDischarge, "build", recording_build)
+    monkeypatch.setattr(hopper.HopperDischarge, "step_scheme", recording_scheme)
+    config = mini(run={"times": [0.0, 2.0], "layer_times": [1.0], "heights": [20.0]})
+    s = hopper.run(config, OutputDir.create(mpi_tmp_path / "window", comm=comm), comm=comm,
+                   quiet=True)
+    assert s["status"] == "complete"
+    g = hopper.build_model(validate(config, hopper.SCHEMA)).geometry
+    gap = 0.25 * 5.0e-3  # kink_gap = h_layer / 4
+    above = [z - g.z_switch for z in built]
+    assert not [a for a in above if 1e-9 < a < gap * (1.0 - 1e-9)]  # no sliver
+    assert any(abs(a - gap) < 1e-12 for a in above)  # the window's entry
+    t_entry, t_switch = g.time_of(g.z_switch + 5.0e-3), g.t_switch
+    assert t_switch < 2.0
+    inside = [sch for t, h, sch in schemes if t < t_switch and t + h > t_entry]
+    assert inside and set(inside) == {"euler"}
+    assert {sch for t, h, sch in schemes if not (t < t_switch and t + h > t_entry)} == {"cn"}

@@ -381,6 +381,7 @@ class HopperDischarge:
         self._motion = None
         self._t_new = 0.0
         self._forced: set[float] = set()
+        self.euler_from = model.geometry.time_of(model.geometry.z_switch + float(h_layer))
         self._pending_remesh = False
         self.events = self._events(remesh_at)
         recipe = {"z_c": g.z_c0}
@@ -394,7 +395,8 @@ class HopperDischarge:
 
     # -- geometry events ----------------------------------------------------------------------
     def _events(self, extra: tuple[float, ...]) -> list[float]:
-        """Times of forced remeshes: the interface's kink window, the switch, ``extra``.
+        """Times of forced remeshes: the interface's kink window, the corner's window (see
+        :meth:`_needed`), the switch, ``extra``.
 
         The surface's corner reaches the kink at the switch; the step before ends
         ``5e-12 max(1, t)`` s earlier, where the corner is merged with the kink in a remesh.
@@ -405,9 +407,10 @@ class HopperDischarge:
         """
         g = self.geometry
         times = [float(t) for t in extra]
-        z_hi = kink_window(g, self.mesh_options["kink_gap"])[1]
-        if z_hi < g.z_c0:
-            times.append(g.time_of(z_hi))
+        gap = self.mesh_options["kink_gap"]
+        for z_hi in (kink_window(g, gap)[1], g.z_switch + gap):
+            if z_hi < g.z_c0:
+                times.append(g.time_of(z_hi))
         self.switch = g.t_switch
         self.switch_remesh = self.switch - 5e-12 * max(1.0, self.switch)
         if self.switch_remesh > 0.0:
@@ -439,13 +442,45 @@ class HopperDischarge:
         return {"z_c": float(self.geometry.z_c(t))}
 
     def _needed(self, domain: Domain) -> bool:
+        """A forced remesh, an inverted cell, or a quality below the limits, except in the
+        corner's window.
+
+        The corner's window: the last ``kink_gap`` of the surface's corner above the kink. The
+        run remeshes when the corner enters it and then not for quality until the switch, where
+        the corner merges with the kink: the cells between the corner and the kink collapse in
+        the step up to the switch, and a mesh built inside the window would put a sliver there
+        (fig. 5.7's fill: a quality remesh 0.065 mm above the kink, and the step that collapsed
+        that sliver left c = -0.30 at the corner node). The window's cells, of height
+        ``kink_gap``, collapse within the bounds by backward Euler steps (:meth:`step_scheme`).
+        """
         if self._pending_remesh:
             self._pending_remesh = False
             return True
         q = quality(domain, reference=None if self._motion is None else self._motion.reference)
         if q["inverted"]:
             return True
+        if self._in_corner_window(self._t_new):
+            return False
         return q["min_angle_deg"] < self.min_angle_deg or q["min_area_ratio"] < self.min_area_ratio
+
+    def step_scheme(self, t: float, h: float, scheme: str) -> str:
+        """Backward Euler for a step that ends with the surface's corner less than ``h_layer``
+        above the kink or takes it there (``scheme`` otherwise).
+
+        The cells between the corner and the kink are squeezed and collapse up to the switch,
+        and Crank-Nicolson rings on that. Measured: fig. 5.7's fill with CN left c = -0.087 at
+        the corner node after the collapsing step of the corner's window (:meth:`_needed`),
+        c >= 1e-6 with backward Euler; the small hopper of ``tests/test_discharge_scene.py`` left
+        a sum-c drift of 2.9e-3 with Euler in the window only, 4.1e-4 from ``h_layer/2`` above
+        the kink, 2.0e-4 from ``h_layer``. In fig. 5.7 that is 3 of ~300 steps.
+        """
+        return "euler" if t < self.switch and t + h > self.euler_from else scheme
+
+    def _in_corner_window(self, t: float) -> bool:
+        """Whether the surface's corner is less than ``kink_gap`` above the kink at ``t``."""
+        g = self.geometry
+        z = float(g.z_c(t))
+        return g.z_switch < z < g.z_switch + self.mesh_options["kink_gap"]
 
     def _kinds(self, domain: Domain) -> dict[str, Any]:
         g = self.geometry
@@ -580,7 +615,7 @@ class HopperDischarge:
     def stepper(self, dt: float, *, checkpoint=None, state_getter=None,
                 state_setter=None) -> TimeStepper:
         """A fixed-step driver of the problem (its mesh motion and remeshing timed)."""
-        return TimeStepper(_TimedProblem(self.problem, self.timers),
+        return TimeStepper(_TimedProblem(self.problem, self.timers, self.step_scheme),
                            StepControl(scheme=self.scheme, dt=dt),
                            checkpoint=checkpoint, state_getter=state_getter,
                            state_setter=state_setter)
@@ -654,8 +689,9 @@ class _TimedKinematics:
 class _TimedProblem:
     """Delegates to a MovingProblem and times its prepare/accept (mesh motion, remeshing)."""
 
-    def __init__(self, problem: MovingProblem, timers: dict[str, float]) -> None:
-        self._p, self._timers = problem, timers
+    def __init__(self, problem: MovingProblem, timers: dict[str, float],
+                 step_scheme: Callable[[float, float, str], str]) -> None:
+        self._p, self._timers, self.step_scheme = problem, timers, step_scheme
 
     def __getattr__(self, name: str) -> Any:
         return getattr(self._p, name)
@@ -1015,9 +1051,10 @@ def run(config: Mapping[str, Any], out: OutputDir, *, comm: MPI.Comm, quiet: boo
             C = sim.system.C_old
             lo, hi = sim.system.bounds(C)
             drift = sim.system.sum_drift(C)
-            before = sim.problem.take_pre_transfer_bounds()  # a remesh clips: see it first
-            if before is not None:
+            before = sim.problem.take_pre_transfer_bounds()  # a remesh clips and renormalises:
+            if before is not None:                           # see what the step left first
                 lo, hi = min(lo, before[0]), max(hi, before[1])
+                drift = max(drift, before[2])
             state.update(sum_drift=max(state["sum_drift"], drift),
                          c_min=min(state["c_min"], lo), c_max=max(state["c_max"], hi))
             bar.update(t=f"{stepper.t:.3f}")

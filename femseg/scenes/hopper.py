@@ -1141,6 +1141,10 @@ def _fill_checks(srun: SceneRun, fill) -> None:
                hint="the stage grid does not cover the discharge's V: a bug (report it)")
 
 
+_SWEEP_NAMES = {"fill.modulation.duty": r"duty $t_f/(t_f + t_s)$"}
+"""Axis names of swept keys with a physical name (the rest keep their scene-file path)."""
+
+
 def sweep_figure(out: OutputDir, cases: list[dict[str, Any]], summaries: list[dict[str, Any]], *,
                  comm: MPI.Comm) -> None:
     """A hopper sweep's discharge-profile spread (max |a_d/a_t - 1| and the standard deviation
@@ -1157,7 +1161,7 @@ def sweep_figure(out: OutputDir, cases: list[dict[str, Any]], summaries: list[di
                      sp.get("std", float("nan")),
                      float("nan") if d.get("crossover") is None else d["crossover"]])
         status = (s or {}).get("status")
-        labels.append(", ".join(f"{k} = {c[k]}" for k in keys)
+        labels.append(", ".join(f"{_SWEEP_NAMES.get(k, k)} = {c[k]}" for k in keys)
                       + ("" if status == "complete" else f" ({status})"))
     table = np.array(rows, dtype=float)
     if comm.rank == 0:
@@ -1173,13 +1177,13 @@ def sweep_figure(out: OutputDir, cases: list[dict[str, Any]], summaries: list[di
             if np.size(d.get("V_d_over_V_t", [])):
                 left.plot(d["V_d_over_V_t"], d["a_d_over_a_t"], lw=0.9, label=label)
         left.axhline(1.0, color="k", lw=0.5)
-        left.set_xlabel("V_d/V_t")
-        left.set_ylabel("a_d/a_t")
+        left.set_xlabel(r"discharged fraction $V_d/V_t$")
+        left.set_ylabel(r"$\bar a_d/\bar a_t$")
         left.legend(fontsize=6)
         x = table[:, 0] if np.all(np.isfinite(table[:, 0])) else np.arange(len(rows))
-        right.plot(x, table[:, 1], "o-", label="max |a_d/a_t - 1|")
-        right.plot(x, table[:, 2], "s-", label="std of a_d/a_t over V_d/V_t")
-        right.set_xlabel(keys[0] if keys else "case")
+        right.plot(x, table[:, 1], "o-", label=r"max $|\bar a_d/\bar a_t - 1|$")
+        right.plot(x, table[:, 2], "s-", label=r"std of $\bar a_d/\bar a_t$ over $V_d/V_t$")
+        right.set_xlabel(_SWEEP_NAMES.get(keys[0], keys[0]) if keys else "case")
         right.set_ylabel("discharge spread")
         right.set_ylim(bottom=0.0)
         right.legend(fontsize=7)

@@ -132,7 +132,8 @@ from femseg.kinematics.modulated import (
     ConstantFeed, CyclicFeed, FeedSchedule, PropagatingFlux, RampFeed, SinusoidalFeed,
     TraceFeed, layer_profile,
 )
-from femseg.linear import LinearSolver
+from femseg.flux_correction import PetscFct
+from femseg.linear import LinearSolver, default_petsc_options
 from femseg.output import OutputDir, atomic_write_bytes, new_figure
 from femseg.release import release_when_dropped
 from femseg.problem import assembly_time
@@ -334,6 +335,10 @@ SCHEMA = Section(
                   "(stable for any dt), or the lagged percolation velocity (Picard)"),
         Field("closure", str, default="eliminate", choices=("eliminate", "all"),
               doc="solve n - 1 species, c_n = 1 - sum (eq. 2.16: sum c = 1 exact), or all n"),
+        Field("limiter", str, default="none", choices=("none", "fct"),
+              doc="layer model: the SUPG step as is, or flux-corrected (FEM-FCT, "
+                  "femseg.flux_correction: c in [0, 1] where the SUPG step over- or "
+                  "undershoots)"),
     ),
     OUTPUTS,
 )
@@ -684,6 +689,7 @@ class LayerNumerics:
     grading: float = 0.8
     preconditioner: str = "base"
     linearisation: str = "newton"
+    limiter: str = "none"
 
     @classmethod
     def from_params(cls, n: Params) -> LayerNumerics:
@@ -693,7 +699,7 @@ class LayerNumerics:
                    picard_max=n.picard_max, steady_tol=n.steady_tol,
                    quadrature_degree=n.quadrature_degree, closure=n.closure,
                    grading=n.grading, preconditioner=n.preconditioner,
-                   linearisation=n.linearisation)
+                   linearisation=n.linearisation, limiter=n.limiter)
 
 
 @dataclass(slots=True)
@@ -705,6 +711,9 @@ class _Operators:
     step: PrecomputedStep | None
     inflow: PETSc.Vec | None = None
     newton: fem.Form | None = None
+    mass: fem.Form | None = None
+    old: fem.Form | None = None
+    matrices: dict[str, PETSc.Mat] = field(default_factory=dict)
 
 
 class LayerProblem:
@@ -819,6 +828,8 @@ class LayerProblem:
         self.budget = {"fed": np.zeros(self.n), "deposited": np.zeros(self.n),
                        "eroded": np.zeros(self.n)}
         self._step_info: dict[str, Any] = {}
+        self._fct: PetscFct | None = None
+        self._m_lumped: np.ndarray | None = None
         self.set_kinematics(0.0 if not self.propagating else None)
         self.data.c_in.x.array[:] = 0.0
 
@@ -930,6 +941,8 @@ class LayerProblem:
         newton = fem.form(-ufl.replace(a_seg, {trial: ufl.as_ufl(1.0),
                                                self.data.seg: self._s01 * self._c_star**2}))
         ops = _Operators(forms=(a_base, a_seg, L), solver=solver, step=None, newton=newton)
+        if self.numerics.limiter == "fct":
+            self._limiter_forms(ops, terms, L)
         if precompute:
             ops.step = PrecomputedStep(a_base, a_seg, L, self.data, self.dt)
             ops.inflow = fem_petsc.assemble_vector(self._inflow_vector)
@@ -940,6 +953,66 @@ class LayerProblem:
             self._petsc.extend(self._vectors)
         self._ops[key] = ops
         return ops
+
+    def _limiter_forms(self, ops: _Operators, terms: TransportTerms, L: ufl.Form) -> None:
+        """The consistent mass M_C (Galerkin + SUPG: what the step's A and b hold) and the
+        old-level operator B = dL/dc_old of the step, for the flux correction."""
+        trial = ufl.TrialFunction(self.V)
+        L_euler = species_step_form(self.V, terms, self.data, scheme="euler", dt=self.dt,
+                                    split=True)[2]
+        ops.mass = fem.form(self.dt * ufl.derivative(L_euler, self.data.c_old, trial))
+        ops.old = fem.form(ufl.derivative(L, self.data.c_old, trial))
+        for name, form in (("mass", ops.mass), ("old", ops.old)):
+            ops.matrices[name] = fem_petsc.create_matrix(form)
+            self._petsc.append(ops.matrices[name])
+
+    def _assembled(self, ops: _Operators, name: str) -> PETSc.Mat:
+        A = ops.matrices[name]
+        A.zeroEntries()
+        fem_petsc.assemble_matrix(A, getattr(ops, name))
+        A.assemble()
+        return A
+
+    def _limit(self, ops: _Operators, A: PETSc.Mat, b: PETSc.Vec, c_old: np.ndarray,
+               c_high: np.ndarray, seg_old: np.ndarray) -> np.ndarray:
+        """The flux-corrected solution (femseg.flux_correction) of the species step ``A c = b``
+        whose high-order solution is ``c_high``; local array with ghosts."""
+        own = self.n_owned
+        if self._fct is None:
+            self._fct = PetscFct(A, default_petsc_options(self.comm.size, kind="direct"),
+                                 prefix=f"modheap_fct_{id(self)}_")
+            self._petsc.extend(self._fct.petsc_objects())
+            vec = fem.assemble_vector(fem.form(ufl.TestFunction(self.V) * self._dx))
+            vec.scatter_reverse(la.InsertMode.add)
+            self._m_lumped = vec.array[:own].copy()
+        M = self._assembled(ops, "mass")
+        self.data.seg_old.x.array[:] = seg_old
+        B = self._assembled(ops, "old")
+        out = fem.Function(self.V)
+        self._fct.solve(A, B, M, self._m_lumped, float(self.dt.value), c_old[:own],
+                        c_high[:own], b, out.x.petsc_vec)
+        out.x.scatter_forward()
+        return out.x.array.copy()
+
+    def _limited(self, ops: _Operators, C_high: np.ndarray, W_used: np.ndarray,
+                 rhs: list[PETSc.Vec], W_old: np.ndarray) -> np.ndarray:
+        """``C_high`` with every solved species flux-corrected; the eliminated one 1 - sum.
+
+        The operator of species i is the one of its last sweep (linearisation ``W_used``)."""
+        C = C_high.copy()
+        solved = len(rhs)
+        for i in range(solved):
+            if solved > 1:  # the operator of species i again
+                if ops.step is not None:
+                    ops.step.lhs.set_species(W_used[:, i])
+                else:
+                    self.data.seg.x.array[:] = W_used[:, i]
+                    ops.solver.update_matrix()
+            A = ops.step.lhs.A if ops.step is not None else ops.solver.A
+            C[:, i] = self._limit(ops, A, rhs[i], self.C_old[:, i], C_high[:, i], W_old[:, i])
+        if solved < self.n:
+            C[:, -1] = 1.0 - C[:, :-1].sum(axis=1)
+        return C
 
     # -- the step -----------------------------------------------------------------------------
     def segregation(self, phase: int) -> np.ndarray:
@@ -1094,6 +1167,7 @@ class LayerProblem:
         C_new = np.empty_like(C_iter)
         newton = self.numerics.linearisation == "newton" and self.n == 2 and solved == 1
         rhs = self._vectors[0].duplicate() if newton else None
+        W_used = np.empty_like(C_iter)
         for it in range(1, last + 1):
             W = C_iter @ S.T
             if newton:  # gamma S01 (1 - c) c = gamma S01 [(1 - 2 c*) c + c*^2] + O(c - c*)^2
@@ -1108,6 +1182,7 @@ class LayerProblem:
                 rhs.axpy(1.0, self._vectors[0])
             for i in range(solved):
                 c.x.array[:] = C_iter[:, i]
+                W_used[:, i] = W[:, i]
                 b_i = rhs if newton else self._vectors[i]
                 if step is not None:
                     step.lhs.set_species(W[:, i])
@@ -1132,6 +1207,9 @@ class LayerProblem:
             if sweeps is None:
                 raise FemsegError("numerics.picard_max", f"Picard did not converge (change "
                                   f"{change:.3e})", "a smaller dt or more iterations")
+        if self.numerics.limiter == "fct":
+            C_iter = self._limited(ops, C_iter, W_used,
+                                   [rhs] if newton else self._vectors[:solved], W_old)
         if rhs is not None:
             rhs.destroy()
         self.C = C_iter

@@ -56,8 +56,8 @@ from petsc4py import PETSc
 from femseg.errors import FemsegError
 
 __all__ = ["FctStep", "PetscFct", "Stencil", "antidiffusive_fluxes", "discrete_upwinding",
-           "fct_step", "local_bounds", "petsc_stencil", "petsc_values", "scipy_stencil", "source_excess",
-           "zalesak"]
+           "fct_step", "local_bounds", "low_order", "petsc_stencil", "petsc_values",
+           "scipy_stencil", "scipy_values", "source_excess", "zalesak"]
 
 
 @dataclass(frozen=True, slots=True)
@@ -233,6 +233,7 @@ class FctStep:
         rhs: M_L c_hat/dt + s (owned).
         c_hat: the limited predictor (owned).
         correction: sum_j alpha_ij f_ij (owned; sums to zero over all ranks).
+        unlimited: sum_j f_ij (owned; with it for the correction, the solve gives c_H).
         alpha: the correction factors per entry.
         s: the sources b - B c_old (owned).
         bound_rows: (A_L - B_L) 1 (owned; the source condition's bound, :func:`source_excess`).
@@ -242,6 +243,7 @@ class FctStep:
     rhs: np.ndarray
     c_hat: np.ndarray
     correction: np.ndarray
+    unlimited: np.ndarray
     alpha: np.ndarray
     s: np.ndarray
     bound_rows: np.ndarray
@@ -289,7 +291,7 @@ def fct_step(stencil: Stencil, a: tuple[np.ndarray, np.ndarray],
     s = b - stencil.row_sum(b_old[0] * old_g[stencil.cols])
     c_hat = c_tilde + dt * correction / m_lumped
     return FctStep(a_low=a_low, rhs=m_lumped * c_hat / dt + s, c_hat=c_hat,
-                   correction=correction, alpha=alpha, s=s,
+                   correction=correction, unlimited=stencil.row_sum(f), alpha=alpha, s=s,
                    bound_rows=stencil.row_sum(a_low) - b_low)
 
 

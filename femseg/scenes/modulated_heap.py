@@ -335,7 +335,7 @@ SCHEMA = Section(
                   "(stable for any dt), or the lagged percolation velocity (Picard)"),
         Field("closure", str, default="eliminate", choices=("eliminate", "all"),
               doc="solve n - 1 species, c_n = 1 - sum (eq. 2.16: sum c = 1 exact), or all n"),
-        Field("limiter", str, default="none", choices=("none", "fct"),
+        Field("limiter", str, default="fct", choices=("none", "fct"),
               doc="layer model: the SUPG step as is, or flux-corrected (FEM-FCT, "
                   "femseg.flux_correction: c in [0, 1] where the SUPG step over- or "
                   "undershoots)"),
@@ -973,10 +973,19 @@ class LayerProblem:
         A.assemble()
         return A
 
+    def _set_operator(self, ops: _Operators, seg: np.ndarray) -> PETSc.Mat:
+        """The step operator with the percolation sum ``seg`` (the operator of a sweep)."""
+        if ops.step is not None:
+            ops.step.lhs.set_species(seg)
+            return ops.step.lhs.A
+        self.data.seg.x.array[:] = seg
+        ops.solver.update_matrix()
+        return ops.solver.A
+
     def _limit(self, ops: _Operators, A: PETSc.Mat, b: PETSc.Vec, c_old: np.ndarray,
-               c_high: np.ndarray, seg_old: np.ndarray) -> np.ndarray:
+               c_high: np.ndarray) -> np.ndarray:
         """The flux-corrected solution (femseg.flux_correction) of the species step ``A c = b``
-        whose high-order solution is ``c_high``; local array with ghosts."""
+        towards the high-order solution ``c_high``; local array with ghosts."""
         own = self.n_owned
         if self._fct is None:
             self._fct = PetscFct(A, default_petsc_options(self.comm.size, kind="direct"),
@@ -986,7 +995,6 @@ class LayerProblem:
             vec.scatter_reverse(la.InsertMode.add)
             self._m_lumped = vec.array[:own].copy()
         M = self._assembled(ops, "mass")
-        self.data.seg_old.x.array[:] = seg_old
         B = self._assembled(ops, "old")
         out = fem.Function(self.V)
         self._fct.solve(A, B, M, self._m_lumped, float(self.dt.value), c_old[:own],
@@ -994,22 +1002,25 @@ class LayerProblem:
         out.x.scatter_forward()
         return out.x.array.copy()
 
-    def _limited(self, ops: _Operators, C_high: np.ndarray, W_used: np.ndarray,
-                 rhs: list[PETSc.Vec], W_old: np.ndarray) -> np.ndarray:
+    def _limited(self, ops: _Operators, C_high: np.ndarray, S: np.ndarray,
+                 W_old: np.ndarray) -> np.ndarray:
         """``C_high`` with every solved species flux-corrected; the eliminated one 1 - sum.
 
-        The operator of species i is the one of its last sweep (linearisation ``W_used``)."""
+        The limited step is one more lagged-velocity (Picard) step at the high-order state,
+        ``A(W_H) c = b`` with W_H = (C_high S^T)_i and b without Newton's known part, whose
+        fluxes are corrected towards ``C_high``: with Newton, W = S01 (1 - 2 c*) vanishes at
+        c* = 1/2 and the flux sits in the known part of b, a source of either sign that no
+        low-order step keeps in bounds, while W_H = S01 (1 - c_H) is the percolation velocity
+        itself and b holds only the old level, the feed and the bed. With all alpha = 1 the
+        result is C_high up to the Picard residual of C_high (zero at a converged fixed point).
+        """
         C = C_high.copy()
-        solved = len(rhs)
+        W_high = C_high @ S.T
+        solved = self.n - 1 if self.numerics.closure == "eliminate" else self.n
         for i in range(solved):
-            if solved > 1:  # the operator of species i again
-                if ops.step is not None:
-                    ops.step.lhs.set_species(W_used[:, i])
-                else:
-                    self.data.seg.x.array[:] = W_used[:, i]
-                    ops.solver.update_matrix()
-            A = ops.step.lhs.A if ops.step is not None else ops.solver.A
-            C[:, i] = self._limit(ops, A, rhs[i], self.C_old[:, i], C_high[:, i], W_old[:, i])
+            A = self._set_operator(ops, W_high[:, i])
+            self.data.seg_old.x.array[:] = W_old[:, i]
+            C[:, i] = self._limit(ops, A, self._vectors[i], self.C_old[:, i], C_high[:, i])
         if solved < self.n:
             C[:, -1] = 1.0 - C[:, :-1].sum(axis=1)
         return C
@@ -1167,7 +1178,6 @@ class LayerProblem:
         C_new = np.empty_like(C_iter)
         newton = self.numerics.linearisation == "newton" and self.n == 2 and solved == 1
         rhs = self._vectors[0].duplicate() if newton else None
-        W_used = np.empty_like(C_iter)
         for it in range(1, last + 1):
             W = C_iter @ S.T
             if newton:  # gamma S01 (1 - c) c = gamma S01 [(1 - 2 c*) c + c*^2] + O(c - c*)^2
@@ -1182,7 +1192,6 @@ class LayerProblem:
                 rhs.axpy(1.0, self._vectors[0])
             for i in range(solved):
                 c.x.array[:] = C_iter[:, i]
-                W_used[:, i] = W[:, i]
                 b_i = rhs if newton else self._vectors[i]
                 if step is not None:
                     step.lhs.set_species(W[:, i])
@@ -1208,8 +1217,7 @@ class LayerProblem:
                 raise FemsegError("numerics.picard_max", f"Picard did not converge (change "
                                   f"{change:.3e})", "a smaller dt or more iterations")
         if self.numerics.limiter == "fct":
-            C_iter = self._limited(ops, C_iter, W_used,
-                                   [rhs] if newton else self._vectors[:solved], W_old)
+            C_iter = self._limited(ops, C_iter, S, W_old)
         if rhs is not None:
             rhs.destroy()
         self.C = C_iter

@@ -2,7 +2,7 @@
 
 Run (serial, or ``mpirun -n 2``; ``--parts`` picks a subset)::
 
-    python benchmarks/bench_modulated.py [--parts fig42 wedge] [--json modulated.json]
+    python benchmarks/bench_modulated.py [--parts fig42 wedge limiter] [--json modulated.json]
 
 * ``fig42``: ten fast/slow cycles of fig. 4.2 (switching model, the printed groups) at several
   (nx, nz, dt); reference: the finest run. Errors: the deposit of the last cycle (max and RMS
@@ -15,6 +15,11 @@ Run (serial, or ``mpirun -n 2``; ``--parts`` picks a subset)::
   reference: the finest run. Errors: c_small over layer and bed at t = 4 s (max and RMS over the
   coarse run's nodes, the reference evaluated there by linear interpolation on its own mesh),
   and the surface h(x, 4 s).
+* ``limiter``: ``numerics.limiter = "none"`` against ``"fct"`` (femseg.flux_correction) in the
+  same run: fig. 4.2's ten cycles at 80 x 40 and the demo's 100 x 40 (dt 0.02; errors as in
+  ``fig42`` against its reference, 160 x 80, dt 0.01, unlimited) and two cycles of fig. 4.3's
+  printed reading (tau = 1) at the demo's 64 x 96, dt 0.01 (c range, status). Each row has the
+  run time of both settings and their ratio fct/none.
 
 Timings are wall times of the whole scene run (``run_time_s``, set-up and JIT included) on the
 machine as it is; BENCHMARKS.md's numbers are taken on a quiet machine.
@@ -54,36 +59,63 @@ def _run(raw: dict, root: Path, name: str) -> tuple[dict, Path]:
     return mh.run_recorded(validate(raw, mh.SCHEMA), out, comm=comm), out.path
 
 
-def fig42(root: Path) -> list[dict]:
+def _fig42_run(root: Path, nx: int, nz: int, dt: float, limiter: str | None = None) -> tuple:
+    numerics = {"nx": nx, "nz": nz, "dt": dt} | ({"limiter": limiter} if limiter else {})
+    raw = {"phase": FIG42, "run": {"cycles": 10}, "outputs": NO_FILES, "numerics": numerics}
+    summary, path = _run(raw, root, f"fig42_{nx}x{nz}_dt{dt:g}_{limiter or 'default'}")
+    with np.load(path / "deposits.npz") as d:
+        dep, rows_t, x = d["deposit"], d["rows"][:, 0], d["x"]
+    return summary, dep[:, :, 0] / dep.sum(axis=2), rows_t, x
+
+
+def _fig42_errors(run: tuple, ref: tuple) -> dict:
+    """Errors of the last of ten cycles against the reference run (see the module docstring)."""
+    summary, c, t, x = run
+    ref_summary, ref_c, ref_t, ref_x = ref
+    last = t > 9 * 3.6  # the cycle period in t~
+    # reference at this run's (t, x): linear in x, then in t
+    on_x = np.array([np.interp(x, ref_x, row) for row in ref_c])
+    ref_at = np.array([np.interp(t[last], ref_t, on_x[:, j]) for j in range(x.size)]).T
+    err = np.abs(c[last] - ref_at)
+    pen, ref_pen = summary["interpenetration"], ref_summary["interpenetration"]
+    return {"status": summary["status"], "run_time_s": summary.get("run_time_s"),
+            "deposit_max_err": float(err.max()),
+            "deposit_rms_err": float(np.sqrt(np.mean(err**2))),
+            "delta_x_last": pen["delta_x_tilde"][-1],
+            "delta_x_err": abs(pen["delta_x_tilde"][-1] - ref_pen["delta_x_tilde"][-1]),
+            "spacing_minus_mass_conservation_mm": summary["layer_spacing"]["difference"],
+            "c_range": [summary["concentration"]["min"], summary["concentration"]["max"]]}
+
+
+def limiter(root: Path) -> list[dict]:
+    ref = _fig42_run(root, 160, 80, 0.01, "none")
     rows = []
-    runs = {}
-    for nx, nz, dt in FIG42_RUNS:
-        raw = {"phase": FIG42, "run": {"cycles": 10}, "outputs": NO_FILES,
-               "numerics": {"nx": nx, "nz": nz, "dt": dt}}
-        summary, path = _run(raw, root, f"fig42_{nx}x{nz}_dt{dt:g}")
-        with np.load(path / "deposits.npz") as d:
-            dep, rows_t, x = d["deposit"], d["rows"][:, 0], d["x"]
-        runs[(nx, nz, dt)] = (summary, dep[:, :, 0] / dep.sum(axis=2), rows_t, x)
-    ref_summary, ref_c, ref_t, ref_x = runs[FIG42_RUNS[-1]]
-    period = 3.6
-    for key in FIG42_RUNS:
-        summary, c, t, x = runs[key]
-        last = t > 9 * period
-        # reference at this run's (t, x): linear in x, then in t
-        on_x = np.array([np.interp(x, ref_x, row) for row in ref_c])
-        ref = np.array([np.interp(t[last], ref_t, on_x[:, j]) for j in range(x.size)]).T
-        err = np.abs(c[last] - ref)
-        pen, ref_pen = summary["interpenetration"], ref_summary["interpenetration"]
-        rows.append({"nx": key[0], "nz": key[1], "dt": key[2], "status": summary["status"],
-                     "run_time_s": summary.get("run_time_s"),
-                     "deposit_max_err": float(err.max()),
-                     "deposit_rms_err": float(np.sqrt(np.mean(err**2))),
-                     "delta_x_last": pen["delta_x_tilde"][-1],
-                     "delta_x_err": abs(pen["delta_x_tilde"][-1] - ref_pen["delta_x_tilde"][-1]),
-                     "spacing_minus_mass_conservation_mm": summary["layer_spacing"]["difference"],
+    for nx, nz, dt in ((80, 40, 0.02), (100, 40, 0.02)):
+        pair = {lim: _fig42_errors(_fig42_run(root, nx, nz, dt, lim), ref)
+                for lim in ("none", "fct")}
+        rows.append({"case": f"fig42 {nx}x{nz} dt {dt:g}", **pair,
+                     "time_ratio_fct_none": pair["fct"]["run_time_s"]
+                     / pair["none"]["run_time_s"]})
+    pair = {}
+    for lim in ("none", "fct"):
+        raw = {"phase": [{"name": "fast", "Lambda": 2.0, "Pe": 60.0, "tau": 1.0},
+                         {"name": "slow", "Lambda": 0.067, "Pe": 60.0, "tau": 1.0}],
+               "run": {"cycles": 2, "initial": "mixed"}, "outputs": NO_FILES,
+               "numerics": {"nx": 64, "nz": 96, "dt": 0.01, "preconditioner": "lu",
+                            "limiter": lim}}
+        summary, _ = _run(raw, root, f"fig43_printed_tau1_{lim}")
+        pair[lim] = {"status": summary["status"], "run_time_s": summary.get("run_time_s"),
                      "c_range": [summary["concentration"]["min"],
-                                 summary["concentration"]["max"]]})
+                                 summary["concentration"]["max"]]}
+    rows.append({"case": "fig43 printed tau 1, 2 cycles, 64x96 dt 0.01", **pair,
+                 "time_ratio_fct_none": pair["fct"]["run_time_s"] / pair["none"]["run_time_s"]})
     return rows
+
+
+def fig42(root: Path) -> list[dict]:
+    runs = {key: _fig42_run(root, *key) for key in FIG42_RUNS}
+    return [{"nx": key[0], "nz": key[1], "dt": key[2],
+             **_fig42_errors(runs[key], runs[FIG42_RUNS[-1]])} for key in FIG42_RUNS]
 
 
 def wedge(root: Path) -> list[dict]:
@@ -124,7 +156,7 @@ def wedge(root: Path) -> list[dict]:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--parts", nargs="+", default=["fig42", "wedge"],
-                        choices=["fig42", "wedge"])
+                        choices=["fig42", "wedge", "limiter"])
     parser.add_argument("--json", default=None)
     parser.add_argument("--out", default=None, help="keep the runs here (default: a temp dir)")
     args = parser.parse_args()
@@ -135,7 +167,7 @@ def main() -> None:
     root = Path(args.out or tmp)
     results = {"ranks": comm.size}
     for part in args.parts:
-        results[part] = {"fig42": fig42, "wedge": wedge}[part](root)
+        results[part] = {"fig42": fig42, "wedge": wedge, "limiter": limiter}[part](root)
         if comm.rank == 0:
             for row in results[part]:
                 print(part, json.dumps(row))

@@ -30,20 +30,16 @@ Writes one scene run per case (``<out>/<reading>_tau<tau>/``), ``<out>/fig43.png
 stratified heaps, one row per reading, with the colour key) and ``<out>/fig43.json`` (the
 evidence table with each case's status). With ``CI`` set, one cycle on a coarse mesh.
 
-**Every case ends "failed" on its bounds check, and so does the script (exit status 3)**, after
-writing all its outputs. The phase with Lambda = 2, Pe = 60 (in both readings) has a sharp interior
-small/large boundary (Lambda gamma~ Pe ~ 230 at z~ = -0.18, where the undershoot sits: width ~4e-3
-delta) that runs obliquely through the layer; P1 on the structured mesh undershoots there by O(h_x)
-(measured, the steady layer of that phase alone, so no start or step effect): c_min = -0.066,
--0.038, -0.022 at nx = 64, 128, 256 (nz = 96), -0.054 at 64 x 192; the other diagonal (-0.055),
-quadrilaterals (-0.050), quadrilaterals with vertex (Gauss-Lobatto) quadrature (-0.043) and an
-added streamwise diffusion h_x |u|/2 (-0.030) or h_x |u| (-0.016) (trials with temporary code, not
-kept) do not remove it. Reaching [-1e-3, 1 + 1e-3] would take an extrapolated nx ~ 10^4 (hours per
-case), so the runs keep the strict check and fail; their deposits are the qualitative evidence of
-BENCHMARKS.md, not a validated result: the six cases reach c_min = -0.072 ... -0.103 (measured
-2026-12-15, 12.8 min on 2 ranks with other jobs loading the machine to a load average of 7; the
-same numerics took ~3 min on the quiet machine). Direct (LU) solves, a mixed start, 64 x 96 graded
-cells, dt = 0.01.
+The phase with Lambda = 2, Pe = 60 (in both readings) has a sharp interior small/large boundary
+(Lambda gamma~ Pe ~ 230 at z~ = -0.18: width ~4e-3 delta) that runs obliquely through the layer.
+The SUPG step (``numerics.limiter = "none"``) undershoots there by O(h_x) (its steady layer:
+c_min = -0.066, -0.038, -0.022 at nx = 64, 128, 256, nz = 96; quadrilaterals, the other
+diagonal and added streamwise diffusion did not remove it), and all six cases ended "failed" on
+their bounds check (c_min = -0.072 ... -0.103). The cases therefore run with the flux-corrected
+step (``limiter = "fct"``, :mod:`femseg.flux_correction`): all six are "complete", c within
+[8e-13, 1 - 8e-13] (measured 2026-12-15, 5.6 min on 2 ranks at a load average of 2.5-4), and the
+readings compare as before (BENCHMARKS.md). Direct (LU) solves, a mixed start, 64 x 96 graded
+cells, dt = 0.01. A case that leaves the bounds still ends "failed" and the script exits 3.
 """
 
 import dolfinx_solver  # noqa: F401  (must precede dolfinx)
@@ -74,7 +70,7 @@ def case(reading: str, tau: float, cycles: int, ci: bool, *, nx: int = 64, nz: i
         "run": {"cycles": cycles, "initial": "mixed", "snapshots": [float(cycles)]},
         "analysis": {"skip_cycles": min(1, cycles - 1)},
         "numerics": {"nx": 32 if ci else nx, "nz": 40 if ci else nz, "dt": 0.02 if ci else dt,
-                     "preconditioner": "lu"},
+                     "preconditioner": "lu", "limiter": "fct"},
         "outputs": {"fields": False},
     }
 

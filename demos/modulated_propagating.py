@@ -20,15 +20,14 @@ Run (serial or ``mpirun -n 2``)::
 Writes ``<out>/switching/``, ``<out>/propagating/`` (full scene runs), ``<out>/compare.png`` and
 ``<out>/compare.json``. With ``CI`` set: 3 cycles on a coarse mesh.
 
-**The propagating run ends "failed" on its bounds check, and so does the script (exit status
-3)**, after writing all its outputs; the switching run is "complete". With delta = 12.5 mm the
-layer's interior small/large boundary is sharp (Lambda gamma~ Pe ~ 74); each fast front steepens
-it obliquely across the layer within a few tenths of a second of the feed change, and P1 on the
-structured mesh undershoots there: in the first cycle c_min = -0.038 at 40 x 80, -0.0135 at
-80 x 80, -0.0104 at 160 x 80, -0.0099 at 80 x 160 (dt = 0.04; the same mechanism as fig. 4.3's,
-see ``demos/modulated_fig43.py``). [-1e-3, 1 + 1e-3] is out of reach at an affordable resolution,
-so the propagating numbers below (Delta H, Delta x) come from a failed run: qualitative, not
-validated.
+With delta = 12.5 mm the layer's interior small/large boundary is sharp (Lambda gamma~ Pe ~ 74);
+each fast front steepens it obliquely across the layer, and the SUPG step
+(``numerics.limiter = "none"``) undershoots there (first cycle: c_min = -0.038 at 40 x 80,
+-0.0135 at 80 x 80, -0.0104 at 160 x 80, -0.0099 at 80 x 160): the propagating run ended
+"failed" on its bounds check. Both models therefore run with the flux-corrected step
+(``limiter = "fct"``, :mod:`femseg.flux_correction`): both are "complete" (measured 2026-12-15 at
+80 x 80: propagating c within [5.8e-7, 1 - 5.8e-7], switching [1.5e-5, 1 - 1.5e-5]). A run that
+leaves the bounds still ends "failed" and the script exits 3.
 """
 
 import dolfinx_solver  # noqa: F401  (must precede dolfinx)
@@ -55,7 +54,8 @@ def scene(model: str, cycles: int, ci: bool) -> dict:
         "run": {"model": model, "cycles": cycles, "snapshots": [float(cycles)]},
         "front": {"t_reach": 4.0},
         "numerics": {"nx": 40 if ci else 80, "nz": 24 if ci else 80,
-                     "dt": 0.05 if ci else (0.04 if model == "propagating" else 0.02)},
+                     "dt": 0.05 if ci else (0.04 if model == "propagating" else 0.02),
+                     "limiter": "fct"},
         "outputs": {"fields": False},
     }
 

@@ -26,17 +26,37 @@ antidiffusive fluxes (Y = M_C - M_L, Delta = c_H - c_old)
 Limited step (the implicit FEM-FCT of Kuzmin, Möller & Turek 2004, "High-resolution FEM-FCT
 schemes for multidimensional conservation laws", CMAME 193, one flux sweep started from c_H):
 Zalesak's limiter (Zalesak 1979, J. Comput. Phys. 31) gives alpha_ij = alpha_ji in [0, 1] with
-the bounds u_min_i, u_max_i = the extrema of c_old over node i's stencil (clipped to [lo, hi]):
+the bounds u_min_i, u_max_i = the extrema of the predictor c_tilde (= c_old for backward Euler)
+over node i's stencil, clipped to [lo, hi]:
 
-    c_hat = c_old + dt M_L^{-1} sum_j alpha_ij f_ij,      A_L c = M_L c_hat/dt + g.
+    c_hat = c_tilde + dt M_L^{-1} sum_j alpha_ij f_ij,      A_L c = M_L c_hat/dt + s,
 
-Guaranteed: u_min_i <= c_hat_i <= u_max_i; sum_i m_i c_hat_i = sum_i m_i c_old_i to round-off
-(the correction is antisymmetric; the solve then balances mass like the high-order step);
-alpha = 1 everywhere gives c = c_H exactly (no accuracy lost where no bound is at stake). With
-A_L an M-matrix, c >= lo and c <= hi if ``lo (K 1)_i <= g_i <= hi (K 1)_i`` for every node (with
-lo = 0: g >= 0). Not guaranteed: that source condition (inflow and bed data satisfy it, the
-Crank–Nicolson old-level part and Newton's known flux need not: :func:`source_excess` measures
-it), and anything about the iteration that produced A (Picard/Newton linearisation point).
+s = b - B c_old the sources (B the old-level operator of b; M_C/dt for backward Euler).
+
+Crank–Nicolson (B = M_C/dt - (1 - theta) K_old): the old-level operator is split the same way,
+K_B = (1 - theta) K_old = D_B + L0_B + E_B with D_B its discrete upwinding, E_B = diag(column
+sums of K_B) (the outflow terms) and L0_B (off-diagonals <= 0, zero column sums) moved to the new
+level: A_L = M_L/dt + K - D + L0_B, B_L = M_L/dt - E_B, c_tilde = dt M_L^{-1} B_L c_old. Then
+X = A - A_L and Z = B - B_L have zero column sums and ``(Z c_old - X c_H)_i = sum_j f_ij`` with
+
+    f_ij = z_ij c_old,j - z_ji c_old,i - x_ij c_H,j + x_ji c_H,i
+
+(backward Euler: L0_B = E_B = 0 and the fluxes above). The low-order step is backward Euler in
+its interior part: no CFL condition. For a pair c, 1 - c (one species eliminated) the fluxes of
+1 - c are minus those of c (Z - X = -(D + D_B) is symmetric): sum c = 1 stays exact.
+
+Guaranteed: u_min_i <= c_hat_i <= u_max_i; sum_i m_i c_hat_i = sum_i m_i c_tilde_i to round-off
+(the correction is antisymmetric; the solve then balances mass like the high-order step, the
+outflow terms included, so a budget of the high-order scheme closes); alpha = 1 everywhere gives
+c = c_H exactly. With A_L an M-matrix, lo <= c <= hi if B_L >= 0 (m_i/dt >= (E_B)_i at outflow
+nodes) and ``lo r_i <= s_i <= hi r_i`` at every node, r = (A_L - B_L) 1 (with lo = 0: s >= 0).
+Not guaranteed: B_L >= 0 at large steps, that source condition (feed and bed data satisfy its
+lower side; its upper side, the bound of 1 - c, fails where a compressive segregation velocity
+gives K negative row sums: :func:`source_excess` measures it), and anything about the iteration
+that produced A (Picard/Newton linearisation point). Known weakness (measured on the modulated
+heap): at large local CFL numbers the implicit solve weights the limited predictor by m_i/dt
+only, so where alpha < 1 the result can be far from c_H (up to 0.1-0.4 in fig. 4.2's thin
+surface cells), i.e. more diffusive than the SUPG step.
 
 The arithmetic is rank-local on the owned rows of the operator, vectorised over the matrix
 entries (:class:`Stencil`); only nodal vectors cross ranks (:meth:`Stencil.gather`).

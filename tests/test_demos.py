@@ -26,14 +26,7 @@ SCENE_FILES = sorted(DEMOS.glob("*.toml"))
 SCRIPTS = sorted(DEMOS.glob("*.py"))
 TIMEOUT_S = 600
 
-KNOWN_FAILURES: dict[str, str] = {
-    "modulated_fig43.py": "modulated heap (helper h-bounds): every case fails its bounds check, "
-                          "exit 3 (Lambda = 2, Pe = 60: O(h_x) undershoot at the oblique interior "
-                          "boundary; see the demo's docstring)",
-    "modulated_propagating.py": "modulated heap (helper h-bounds): the propagating run fails its "
-                                "bounds check, exit 3 (fronts steepen the sharp interior "
-                                "boundary; see the demo's docstring)",
-}
+KNOWN_FAILURES: dict[str, str] = {}
 HEAVY = {"chute_arrays.py", "chute_profiles.py", "heap_polydisperse.py", "hopper_kinematics.py"}
 """Scripts that take more than ~30 s with CI=1 on two shared cores (measured 2026-12-15)."""
 

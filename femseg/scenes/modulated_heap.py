@@ -68,6 +68,15 @@ exactly) with a Newton step on the segregation flux gamma S_12 (1 - c) c
 switching model's operators are precomputed per phase and scheme (the T-maps of
 :mod:`femseg.segregation_operator`; the inflow enters as a fixed vector times the feed
 fraction), the propagating model assembles once per step (split operator).
+``numerics.limiter = "fct"`` corrects every step by algebraic flux correction
+(:mod:`femseg.flux_correction`, Kuzmin's FEM-FCT): one more lagged-velocity step at the
+high-order state (b without Newton's known part, a source of either sign where c* ~ 1/2), whose
+low-order part (discrete upwinding, lumped mass: an M-matrix) keeps c_1 >= 0 and whose
+antidiffusive fluxes towards the SUPG solution are limited by Zalesak's limiter to the local
+bounds of the old level; sum c = 1 and the budgets stay exact. It is bound-preserving in
+practice (measured: the runs below) but more diffusive than the SUPG step (fig. 4.2's
+interpenetration Delta x~ 0.191 against 0.201 unlimited, reference 0.203), so the default is
+``"none"`` and the demos with a sharp interior boundary ask for ``"fct"``.
 
 **Bounds** (switching and propagating models): a run is "complete" only with every concentration
 in [-1e-3, 1 + 1e-3] (``numerics.bounds_tol`` at most 1e-3, :data:`LAYER_BOUNDS_TOL`); otherwise
@@ -78,7 +87,8 @@ hence the default nx = 100; more startup steps or backward Euler do not change i
 layer's undershoot). Groups with a sharp interior small/large boundary (Lambda gamma~ Pe >~ 70:
 fig. 4.3's Lambda = 2, Pe = 60, the propagating demo's fronts) undershoot where it runs obliquely
 through the layer by O(h_x) (-0.066, -0.038, -0.022 at nx = 64, 128, 256): not bounded at an
-affordable resolution, so those runs fail (README, Known limitations).
+affordable resolution without the limiter; with ``limiter = "fct"`` fig. 4.3's cases stay within
+[8e-13, 1 - 8e-13] and the propagating demo's within [5.8e-7, 1 - 5.8e-7] (BENCHMARKS.md).
 
 **Wedge** (``run.model = "wedge"``, :func:`build_wedge_problem`): lab-frame coordinates along and
 normal to the mean slope, mm and s. :mod:`femseg.meshes.wedge` (layer rows graded, a uniform bed
@@ -335,7 +345,7 @@ SCHEMA = Section(
                   "(stable for any dt), or the lagged percolation velocity (Picard)"),
         Field("closure", str, default="eliminate", choices=("eliminate", "all"),
               doc="solve n - 1 species, c_n = 1 - sum (eq. 2.16: sum c = 1 exact), or all n"),
-        Field("limiter", str, default="fct", choices=("none", "fct"),
+        Field("limiter", str, default="none", choices=("none", "fct"),
               doc="layer model: the SUPG step as is, or flux-corrected (FEM-FCT, "
                   "femseg.flux_correction: c in [0, 1] where the SUPG step over- or "
                   "undershoots)"),

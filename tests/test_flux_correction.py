@@ -136,7 +136,7 @@ def _layer(limiter: str, *, nx: int = 32, nz: int = 24, comm=MPI.COMM_WORLD) -> 
 def test_steady_fig43_layer_is_bounded_with_fct_only():
     """(e) The steady layer of fig. 4.3's Lambda = 2, Pe = 60 phase at 32 x 24: SUPG leaves
     [0, 1] (measured c in [-0.234, 1.234]); the limited one stays within 1e-3 (measured
-    [-4e-8, 1 + 4e-8]), with sum c = 1 exact."""
+    [2.7e-11, 1 - 2.7e-11]), with sum c = 1 exact."""
     plain = _layer("none")
     plain.steady_state(0, dt=0.05)
     lo, hi = plain.bounds()

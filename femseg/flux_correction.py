@@ -59,7 +59,9 @@ only, so where alpha < 1 the result can be far from c_H (up to 0.1-0.4 in fig. 4
 surface cells), i.e. more diffusive than the SUPG step.
 
 The arithmetic is rank-local on the owned rows of the operator, vectorised over the matrix
-entries (:class:`Stencil`); only nodal vectors cross ranks (:meth:`Stencil.gather`).
+entries (:class:`Stencil`); only nodal vectors cross ranks (:meth:`Stencil.gather`). The
+modulated heap's layer model (eq. 4.3 of the seed, ch. 4; ``numerics.limiter = "fct"``,
+:class:`femseg.scenes.modulated_heap.LayerProblem`) corrects each step's SUPG solution with it.
 """
 
 from __future__ import annotations

@@ -12,7 +12,7 @@ from mpi4py import MPI
 
 from femseg.config import validate
 from femseg.errors import FemsegError
-from femseg.flux_correction import fct_step, scipy_stencil, scipy_values
+from femseg.flux_correction import fct_step, scipy_stencil, scipy_values, source_excess
 from femseg.scenes import modulated_heap as mh
 
 serial = pytest.mark.skipif(MPI.COMM_WORLD.size > 1, reason="serial scipy operators")
@@ -79,8 +79,8 @@ def test_limited_step_stays_in_bounds_where_galerkin_crank_nicolson_does_not():
 @serial
 def test_correction_is_antisymmetric_and_alpha_one_recovers_the_high_order_step():
     """(b) sum_i of the limited correction is zero (mass moves between nodes only), the limiter
-    acted (some alpha < 1), and with the unlimited fluxes the low-order solve is the high-order
-    solution (the splitting is exact)."""
+    acted (some alpha < 1), the inflow source meets the bounds' source condition, and with the
+    unlimited fluxes the low-order solve is the high-order solution (the splitting is exact)."""
     N = 60
     M, K, m = _advection(N)
     dt = 0.5 / N
@@ -93,6 +93,7 @@ def test_correction_is_antisymmetric_and_alpha_one_recovers_the_high_order_step(
     step = fct_step(st, scipy_values(A, st), scipy_values(B, st), scipy_values(M, st), m, dt,
                     c_old, c_high, b)
     assert step.alpha.min() < 0.5
+    assert source_excess(step) < 1e-12  # the inflow datum 1 satisfies the source condition
     scale = np.abs(step.unlimited).sum()
     assert abs(step.correction.sum()) < 1e-14 * scale and abs(step.unlimited.sum()) < 1e-14 * scale
     assert abs(np.dot(m, step.c_hat) - dt * np.sum(step.rhs - step.correction - step.s)) < 1e-13

@@ -68,6 +68,15 @@ exactly) with a Newton step on the segregation flux gamma S_12 (1 - c) c
 switching model's operators are precomputed per phase and scheme (the T-maps of
 :mod:`femseg.segregation_operator`; the inflow enters as a fixed vector times the feed
 fraction), the propagating model assembles once per step (split operator).
+``numerics.limiter = "fct"`` corrects every step by algebraic flux correction
+(:mod:`femseg.flux_correction`, Kuzmin's FEM-FCT): one more lagged-velocity step at the
+high-order state (b without Newton's known part, a source of either sign where c* ~ 1/2), whose
+low-order part (discrete upwinding, lumped mass: an M-matrix) keeps c_1 >= 0 and whose
+antidiffusive fluxes towards the SUPG solution are limited by Zalesak's limiter to the local
+bounds of the old level; sum c = 1 and the budgets stay exact. It is bound-preserving in
+practice (measured: the runs below) but more diffusive than the SUPG step (fig. 4.2's
+interpenetration Delta x~ 0.191 against 0.201 unlimited, reference 0.203), so the default is
+``"none"`` and the demos with a sharp interior boundary ask for ``"fct"``.
 
 **Bounds** (switching and propagating models): a run is "complete" only with every concentration
 in [-1e-3, 1 + 1e-3] (``numerics.bounds_tol`` at most 1e-3, :data:`LAYER_BOUNDS_TOL`); otherwise
@@ -78,7 +87,8 @@ hence the default nx = 100; more startup steps or backward Euler do not change i
 layer's undershoot). Groups with a sharp interior small/large boundary (Lambda gamma~ Pe >~ 70:
 fig. 4.3's Lambda = 2, Pe = 60, the propagating demo's fronts) undershoot where it runs obliquely
 through the layer by O(h_x) (-0.066, -0.038, -0.022 at nx = 64, 128, 256): not bounded at an
-affordable resolution, so those runs fail (README, Known limitations).
+affordable resolution without the limiter; with ``limiter = "fct"`` fig. 4.3's cases stay within
+[8e-13, 1 - 8e-13] and the propagating demo's within [5.8e-7, 1 - 5.8e-7] (BENCHMARKS.md).
 
 **Wedge** (``run.model = "wedge"``, :func:`build_wedge_problem`): lab-frame coordinates along and
 normal to the mean slope, mm and s. :mod:`femseg.meshes.wedge` (layer rows graded, a uniform bed
@@ -132,7 +142,8 @@ from femseg.kinematics.modulated import (
     ConstantFeed, CyclicFeed, FeedSchedule, PropagatingFlux, RampFeed, SinusoidalFeed,
     TraceFeed, layer_profile,
 )
-from femseg.linear import LinearSolver
+from femseg.flux_correction import PetscFct
+from femseg.linear import LinearSolver, default_petsc_options
 from femseg.output import OutputDir, atomic_write_bytes, new_figure
 from femseg.release import release_when_dropped
 from femseg.problem import assembly_time
@@ -334,6 +345,10 @@ SCHEMA = Section(
                   "(stable for any dt), or the lagged percolation velocity (Picard)"),
         Field("closure", str, default="eliminate", choices=("eliminate", "all"),
               doc="solve n - 1 species, c_n = 1 - sum (eq. 2.16: sum c = 1 exact), or all n"),
+        Field("limiter", str, default="none", choices=("none", "fct"),
+              doc="layer model: the SUPG step as is, or flux-corrected (FEM-FCT, "
+                  "femseg.flux_correction: c in [0, 1] where the SUPG step over- or "
+                  "undershoots)"),
     ),
     OUTPUTS,
 )
@@ -684,6 +699,7 @@ class LayerNumerics:
     grading: float = 0.8
     preconditioner: str = "base"
     linearisation: str = "newton"
+    limiter: str = "none"
 
     @classmethod
     def from_params(cls, n: Params) -> LayerNumerics:
@@ -693,7 +709,7 @@ class LayerNumerics:
                    picard_max=n.picard_max, steady_tol=n.steady_tol,
                    quadrature_degree=n.quadrature_degree, closure=n.closure,
                    grading=n.grading, preconditioner=n.preconditioner,
-                   linearisation=n.linearisation)
+                   linearisation=n.linearisation, limiter=n.limiter)
 
 
 @dataclass(slots=True)
@@ -705,6 +721,9 @@ class _Operators:
     step: PrecomputedStep | None
     inflow: PETSc.Vec | None = None
     newton: fem.Form | None = None
+    mass: fem.Form | None = None
+    old: fem.Form | None = None
+    matrices: dict[str, PETSc.Mat] = field(default_factory=dict)
 
 
 class LayerProblem:
@@ -819,6 +838,8 @@ class LayerProblem:
         self.budget = {"fed": np.zeros(self.n), "deposited": np.zeros(self.n),
                        "eroded": np.zeros(self.n)}
         self._step_info: dict[str, Any] = {}
+        self._fct: PetscFct | None = None
+        self._m_lumped: np.ndarray | None = None
         self.set_kinematics(0.0 if not self.propagating else None)
         self.data.c_in.x.array[:] = 0.0
 
@@ -930,6 +951,8 @@ class LayerProblem:
         newton = fem.form(-ufl.replace(a_seg, {trial: ufl.as_ufl(1.0),
                                                self.data.seg: self._s01 * self._c_star**2}))
         ops = _Operators(forms=(a_base, a_seg, L), solver=solver, step=None, newton=newton)
+        if self.numerics.limiter == "fct":
+            self._limiter_forms(ops, terms, L)
         if precompute:
             ops.step = PrecomputedStep(a_base, a_seg, L, self.data, self.dt)
             ops.inflow = fem_petsc.assemble_vector(self._inflow_vector)
@@ -940,6 +963,77 @@ class LayerProblem:
             self._petsc.extend(self._vectors)
         self._ops[key] = ops
         return ops
+
+    def _limiter_forms(self, ops: _Operators, terms: TransportTerms, L: ufl.Form) -> None:
+        """The consistent mass M_C (Galerkin + SUPG: what the step's A and b hold) and the
+        old-level operator B = dL/dc_old of the step, for the flux correction."""
+        trial = ufl.TrialFunction(self.V)
+        L_euler = species_step_form(self.V, terms, self.data, scheme="euler", dt=self.dt,
+                                    split=True)[2]
+        ops.mass = fem.form(self.dt * ufl.derivative(L_euler, self.data.c_old, trial))
+        ops.old = fem.form(ufl.derivative(L, self.data.c_old, trial))
+        for name, form in (("mass", ops.mass), ("old", ops.old)):
+            ops.matrices[name] = fem_petsc.create_matrix(form)
+            self._petsc.append(ops.matrices[name])
+
+    def _assembled(self, ops: _Operators, name: str) -> PETSc.Mat:
+        A = ops.matrices[name]
+        A.zeroEntries()
+        fem_petsc.assemble_matrix(A, getattr(ops, name))
+        A.assemble()
+        return A
+
+    def _set_operator(self, ops: _Operators, seg: np.ndarray) -> PETSc.Mat:
+        """The step operator with the percolation sum ``seg`` (the operator of a sweep)."""
+        if ops.step is not None:
+            ops.step.lhs.set_species(seg)
+            return ops.step.lhs.A
+        self.data.seg.x.array[:] = seg
+        ops.solver.update_matrix()
+        return ops.solver.A
+
+    def _limit(self, ops: _Operators, A: PETSc.Mat, b: PETSc.Vec, c_old: np.ndarray,
+               c_high: np.ndarray) -> np.ndarray:
+        """The flux-corrected solution (femseg.flux_correction) of the species step ``A c = b``
+        towards the high-order solution ``c_high``; local array with ghosts."""
+        own = self.n_owned
+        if self._fct is None:
+            self._fct = PetscFct(A, default_petsc_options(self.comm.size, kind="direct"),
+                                 prefix=f"modheap_fct_{id(self)}_")
+            self._petsc.extend(self._fct.petsc_objects())
+            vec = fem.assemble_vector(fem.form(ufl.TestFunction(self.V) * self._dx))
+            vec.scatter_reverse(la.InsertMode.add)
+            self._m_lumped = vec.array[:own].copy()
+        M = self._assembled(ops, "mass")
+        B = self._assembled(ops, "old")
+        out = fem.Function(self.V)
+        self._fct.solve(A, B, M, self._m_lumped, float(self.dt.value), c_old[:own],
+                        c_high[:own], b, out.x.petsc_vec)
+        out.x.scatter_forward()
+        return out.x.array.copy()
+
+    def _limited(self, ops: _Operators, C_high: np.ndarray, S: np.ndarray,
+                 W_old: np.ndarray) -> np.ndarray:
+        """``C_high`` with every solved species flux-corrected; the eliminated one 1 - sum.
+
+        The limited step is one more lagged-velocity (Picard) step at the high-order state,
+        ``A(W_H) c = b`` with W_H = (C_high S^T)_i and b without Newton's known part, whose
+        fluxes are corrected towards ``C_high``: with Newton, W = S01 (1 - 2 c*) vanishes at
+        c* = 1/2 and the flux sits in the known part of b, a source of either sign that no
+        low-order step keeps in bounds, while W_H = S01 (1 - c_H) is the percolation velocity
+        itself and b holds only the old level, the feed and the bed. With all alpha = 1 the
+        result is C_high up to the Picard residual of C_high (zero at a converged fixed point).
+        """
+        C = C_high.copy()
+        W_high = C_high @ S.T
+        solved = self.n - 1 if self.numerics.closure == "eliminate" else self.n
+        for i in range(solved):
+            A = self._set_operator(ops, W_high[:, i])
+            self.data.seg_old.x.array[:] = W_old[:, i]
+            C[:, i] = self._limit(ops, A, self._vectors[i], self.C_old[:, i], C_high[:, i])
+        if solved < self.n:
+            C[:, -1] = 1.0 - C[:, :-1].sum(axis=1)
+        return C
 
     # -- the step -----------------------------------------------------------------------------
     def segregation(self, phase: int) -> np.ndarray:
@@ -1132,6 +1226,8 @@ class LayerProblem:
             if sweeps is None:
                 raise FemsegError("numerics.picard_max", f"Picard did not converge (change "
                                   f"{change:.3e})", "a smaller dt or more iterations")
+        if self.numerics.limiter == "fct":
+            C_iter = self._limited(ops, C_iter, S, W_old)
         if rhs is not None:
             rhs.destroy()
         self.C = C_iter

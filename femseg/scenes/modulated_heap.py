@@ -2042,13 +2042,23 @@ WEDGE_COUNTERPARTS = {"nx": "nx", "nz": "n_layer", "dt": "dt", "scheme": "scheme
 """numerics keys of the layer models and the wedge keys that play their part."""
 
 
+LAYER_ONLY_NUMERICS = ("startup_steps", "steady_tol", "grading", "preconditioner",
+                       "linearisation", "limiter")
+"""numerics keys of the layer models that the wedge has no counterpart for."""
+
+
 def _refuse_layer_numerics(p: Params) -> None:
-    """A layer-model key given in a wedge run is an error naming the wedge key to use."""
+    """A layer-model key given in a wedge run is an error naming the wedge key to use (or
+    saying the wedge has none)."""
     defaulted = set(defaulted_keys(p))
     for key, wedge_key in WEDGE_COUNTERPARTS.items():
         if f"numerics.{key}" not in defaulted:
             raise FemsegError(f"numerics.{key}", "is not read by the wedge model",
                               f"wedge.{wedge_key}")
+    for key in LAYER_ONLY_NUMERICS:
+        if f"numerics.{key}" not in defaulted:
+            raise FemsegError(f"numerics.{key}", "is not read by the wedge model (a layer-model "
+                              "setting)", "leave it out of a wedge run")
 
 
 def build_wedge_problem(p: Params, model: ModulatedModel, *, comm: MPI.Comm) -> WedgeRun:

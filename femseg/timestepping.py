@@ -180,7 +180,9 @@ class TimeStepper:
         problem: the problem, or a species system (wrapped in a fixed-mesh problem); the
             system's ``dt`` Constant is set before every solve. A problem with a method
             ``step_scheme(t, h, scheme) -> scheme`` chooses the scheme of each step from the
-            control's (the hopper: backward Euler where the mesh collapses cells).
+            control's, and one with ``step_length(t, h, t_stop) -> h`` may take a step up to
+            the next stop in one (the hopper: backward Euler, and one step through the wall
+            kink's window, where the mesh collapses cells); both need fixed steps.
         control: step selection.
         checkpoint: checkpoint policy, or ``None`` for no checkpoints.
         state_getter: returns the caller's extra ``(arrays, meta)`` to store in a checkpoint
@@ -199,6 +201,10 @@ class TimeStepper:
     ) -> None:
         self.problem = FixedProblem(problem) if isinstance(problem, SpeciesSystem) else problem
         self._step_scheme = getattr(self.problem, "step_scheme", None)
+        self._step_length = getattr(self.problem, "step_length", None)
+        if control.adaptive and (self._step_scheme or self._step_length) is not None:
+            raise FemsegError("numerics.adaptive", "this problem chooses the scheme or length "
+                              "of some steps itself", "fixed steps (adaptive = false)")
         if self.problem.system.dt is None:
             raise FemsegError("scheme", "the species system has no dt Constant",
                               "a transient system")
@@ -312,6 +318,8 @@ class TimeStepper:
             clock.h_try = min(control.dt_max, max(h_next, h_nominal) if clipped else h_next)
             clock.counters.error_max = max(clock.counters.error_max, err)
         else:
+            if self._step_length is not None:
+                h = self._step_length(clock.t, h, t_stop)
             self._fixed_step(h)
             clock.h_prev = h
         clock.t = t_stop if t_stop - (clock.t + h) < 1e-9 * h else clock.t + h

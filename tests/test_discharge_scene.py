@@ -113,28 +113,32 @@ def test_initial_state_from_a_file(mpi_tmp_path):
     assert initial.sum() == pytest.approx(g.half_volume, rel=1e-12)
 
 
-def test_corner_window_builds_no_sliver_and_steps_backward_euler(mpi_tmp_path, monkeypatch):
-    """Up to the switch the cells between the surface's corner and the wall kink collapse. No
-    mesh is built with the corner less than ``kink_gap`` above the kink but above it (a sliver:
-    fig. 5.7's fill had a quality remesh 0.065 mm above, and the collapsing step left c = -0.30),
-    one is built as the corner enters that window, and the steps from h_layer above the kink to
-    the switch are backward Euler (Crank-Nicolson rang there: c = -0.087 in fig. 5.7's fill with
-    the window's remesh alone; here a sum-c drift of 2.9e-3 with Euler in the window only)."""
+@pytest.mark.parametrize("numerics", [{}, {"dt": 0.005, "picard_sweeps": 2}],
+                         ids=["dt0.05", "dt0.005"])
+def test_corner_window_one_step_no_sliver_backward_euler(numerics, mpi_tmp_path, monkeypatch):
+    """Up to the switch the cells between the surface's corner and the wall kink collapse. The
+    run remeshes as the corner enters the last kink_gap above the kink, builds no mesh with the
+    corner inside that window (a sliver: fig. 5.7's fill had a quality remesh 0.065 mm above, and
+    the collapsing step left c = -0.30), crosses the window in one step whatever dt (at dt = 0.005
+    the window is 7.5 steps of dt: taken in steps of dt, c reached [-1.63, 2.33]), and takes the
+    steps from h_layer above the kink to the switch by backward Euler (Crank-Nicolson rang there:
+    c = -0.087 in fig. 5.7's fill)."""
     comm = MPI.COMM_WORLD
-    built, schemes = [], []
-    build, step_scheme = hopper.HopperDischarge.build, hopper.HopperDischarge.step_scheme
+    built, steps = [], []
+    build, prepare = hopper.HopperDischarge.build, hopper._TimedProblem.prepare
 
     def recording_build(self, recipe, generation):
         built.append(float(recipe["z_c"]))
         return build(self, recipe, generation)
 
-    def recording_scheme(self, t, h, scheme):
-        schemes.append((t, h, step_scheme(self, t, h, scheme)))
-        return schemes[-1][2]
+    def recording_prepare(self, t, h, scheme):  # what the step is really taken with
+        steps.append((t, h, scheme))
+        return prepare(self, t, h, scheme)
 
     monkeypatch.setattr(hopper.HopperDischarge, "build", recording_build)
-    monkeypatch.setattr(hopper.HopperDischarge, "step_scheme", recording_scheme)
-    config = mini(run={"times": [0.0, 2.0], "layer_times": [1.0], "heights": [20.0]})
+    monkeypatch.setattr(hopper._TimedProblem, "prepare", recording_prepare)
+    config = mini(run={"times": [0.0, 2.0], "layer_times": [1.0], "heights": [20.0]},
+                  numerics=numerics)
     s = hopper.run(config, OutputDir.create(mpi_tmp_path / "window", comm=comm), comm=comm,
                    quiet=True)
     assert s["status"] == "complete"
@@ -143,8 +147,10 @@ def test_corner_window_builds_no_sliver_and_steps_backward_euler(mpi_tmp_path, m
     above = [z - g.z_switch for z in built]
     assert not [a for a in above if 1e-9 < a < gap * (1.0 - 1e-9)]  # no sliver
     assert any(abs(a - gap) < 1e-12 for a in above)  # the window's entry
-    t_entry, t_switch = g.time_of(g.z_switch + 5.0e-3), g.t_switch
-    assert t_switch < 2.0
-    inside = [sch for t, h, sch in schemes if t < t_switch and t + h > t_entry]
-    assert inside and set(inside) == {"euler"}
-    assert {sch for t, h, sch in schemes if not (t < t_switch and t + h > t_entry)} == {"cn"}
+    entry, switch = g.time_of(g.z_switch + gap), g.t_switch
+    inside = [(t, h) for t, h, _ in steps if entry - 1e-9 <= t < switch - 1e-9]
+    assert len(inside) == 1 and inside[0][0] + inside[0][1] == pytest.approx(switch, abs=1e-9)
+    euler_from = g.time_of(g.z_switch + 5.0e-3)  # h_layer above the kink
+    near = [sch for t, h, sch in steps if t < switch and t + h > euler_from]
+    assert near and set(near) == {"euler"}
+    assert {sch for t, h, sch in steps if not (t < switch and t + h > euler_from)} == {"cn"}

@@ -15,6 +15,7 @@ from mpi4py import MPI
 from femseg.checkpoint import DofKeys, load_checkpoint, save_checkpoint
 from femseg.errors import FemsegError
 from femseg.forms.transport import TransportTerms
+from femseg.problem import FixedProblem
 from femseg.species import PicardOptions, SpeciesSystem
 from femseg.timestepping import CheckpointPolicy, StepControl, TimeStepper
 
@@ -199,3 +200,34 @@ def test_bad_step_control_names_the_field(kwargs, field):
     with pytest.raises(FemsegError) as info:
         StepControl(**kwargs)
     assert info.value.field == field
+
+
+class _Planned(FixedProblem):
+    """A fixed problem that takes backward Euler after t = 0.1 and one step from 0.2 to 0.3."""
+
+    def __init__(self, system: SpeciesSystem) -> None:
+        super().__init__(system)
+        self.taken: list[tuple[float, float, str]] = []
+
+    def step_scheme(self, t: float, h: float, scheme: str) -> str:
+        return "euler" if t >= 0.1 - 1e-12 else scheme
+
+    def step_length(self, t: float, h: float, t_stop: float) -> float:
+        return t_stop - t if abs(t - 0.2) < 1e-12 else h
+
+    def prepare(self, t: float, h: float, scheme: str) -> None:
+        self.taken.append((t, h, scheme))
+        super().prepare(t, h, scheme)
+
+
+def test_a_problem_chooses_scheme_and_length_of_its_steps():
+    """The hooks the hopper's wall-kink window uses: the stepper takes the scheme and the step
+    the problem asks for (one step 0.2 -> 0.3 at dt = 0.025), and refuses them adaptively."""
+    problem = _Planned(_column("cn"))
+    TimeStepper(problem, StepControl(scheme="cn", dt=0.025)).run(0.4, stops=[0.2, 0.3])
+    assert [(round(t, 9), round(h, 9)) for t, h, _ in problem.taken if 0.2 <= t < 0.3] == \
+        [(0.2, 0.1)]
+    assert {s for t, _, s in problem.taken if t < 0.1 - 1e-12} == {"cn"}
+    assert {s for t, _, s in problem.taken if t >= 0.1 - 1e-12} == {"euler"}
+    with pytest.raises(FemsegError, match="^numerics.adaptive"):
+        TimeStepper(_Planned(_column("cn")), StepControl(dt=0.025, adaptive=True, tol=1e-4))

@@ -22,10 +22,13 @@ the split operator A_base + A_seg[s_i] (the shared part once per step). Mesh mot
 (:mod:`femseg.motion`): the free-surface and interface nodes move with the surface (the layer
 band translates where the wall is vertical), the walls and the symmetry line are sliding, the
 outlet is fixed, the rest follows by harmonic extension. The mesh is rebuilt when its quality
-requires it (smallest angle, area ratio), and at the two events of the geometry: when the
-interface's wall end reaches the wall kink and just before the surface does (the switch to the
-converging section). Each rebuild moves the species by P1 interpolation with their volumes
-restored (``numerics.restore_volume``; the defect before restoring is reported).
+requires it (smallest angle, area ratio), and at the events of the geometry: when the
+interface's wall end reaches the wall kink, when the surface's corner comes within ``kink_gap``
+of it (the corner's window: no quality remesh inside, crossed in one step) and just before the
+surface reaches it (the switch to the converging section). The steps from ``h_layer`` above the
+kink to the switch are backward Euler (:meth:`HopperDischarge.step_scheme`). Each rebuild
+moves the species by P1 interpolation with their volumes restored
+(``numerics.restore_volume``; the defect before restoring is reported).
 
 The run ends when the layer bottom reaches the outlet on the centre line (plus one layer cell):
 with the seed's geometry at V_d/V_t = 0.98 (the last 2 % are the V's tip inside the converging
@@ -320,7 +323,8 @@ class HopperDischarge:
         h_layer, h_bulk, grading, h_centre, centre_width: mesh sizes (m) of
             :func:`build_material_domain` (``centre_width`` default ``delta/2``).
         h_kinematics: mesh size (m) of the bulk-velocity solve.
-        scheme: ``"cn"`` or ``"euler"``.
+        scheme: ``"cn"`` or ``"euler"`` (``"cn"``: backward Euler near the wall kink,
+            :meth:`step_scheme`).
         supg: ``"bulk"`` or ``"off"``.
         picard: Picard options (default: one linearly implicit sweep per step).
         quadrature_degree: explicit quadrature degree of the species forms.
@@ -338,6 +342,8 @@ class HopperDischarge:
         problem: the :class:`~femseg.problem.MovingProblem`.
         timers: cumulative seconds of ``motion``, ``kinematics``, ``prepare``, ``accept``
             (ledger and remeshing), ``remesh_build``.
+        euler_from, window_entry: times the surface's corner is ``h_layer`` and ``kink_gap``
+            above the wall kink (:meth:`step_scheme`, :meth:`step_length`).
     """
 
     def __init__(self, model: DischargeModel, *, h_layer: float, h_bulk: float,
@@ -382,6 +388,7 @@ class HopperDischarge:
         self._t_new = 0.0
         self._forced: set[float] = set()
         self.euler_from = model.geometry.time_of(model.geometry.z_switch + float(h_layer))
+        self.window_entry = model.geometry.time_of(model.geometry.z_switch + 0.25 * float(h_layer))
         self._pending_remesh = False
         self.events = self._events(remesh_at)
         recipe = {"z_c": g.z_c0}
@@ -472,9 +479,27 @@ class HopperDischarge:
         the corner node after the collapsing step of the corner's window (:meth:`_needed`),
         c >= 1e-6 with backward Euler; the small hopper of ``tests/test_discharge_scene.py`` left
         a sum-c drift of 2.9e-3 with Euler in the window only, 4.1e-4 from ``h_layer/2`` above
-        the kink, 2.0e-4 from ``h_layer``. In fig. 5.7 that is 3 of ~300 steps.
+        the kink, 2.0e-4 from ``h_layer``. In fig. 5.7 that is 5 of 318 steps (the last one
+        starts at the merge, 5e-12 s before the switch). At a small dt the steps before the
+        window squeeze its cells over several steps, and one Picard sweep per step then drifts
+        sum c: the small hopper at dt = 0.005 s 2.3e-3 with one sweep, 7.5e-6 with two.
         """
         return "euler" if t < self.switch and t + h > self.euler_from else scheme
+
+    def step_length(self, t: float, h: float, t_stop: float) -> float:
+        """One step through the corner's window (from its entry, or a resume inside it, to the
+        next stop: the merge just before the switch), whatever ``h``; ``h`` otherwise.
+
+        The cells between the corner and the kink must collapse in one step from the window's
+        height ``kink_gap``: over several steps they are slivers by the last ones. Measured on
+        the small hopper of ``tests/test_discharge_scene.py`` with the window taken in steps of
+        ``dt``: dt = 0.0125 s left a sum-c drift of 2.2e-3, dt = 0.01 s c in [-0.89, 2.30],
+        dt = 0.005 s c in [-1.63, 2.33]; one step: within the bounds at every dt (the test).
+        """
+        tol = 1e-9 * max(1.0, t)
+        if self.window_entry - tol <= t < self.switch_remesh - tol:
+            return t_stop - t
+        return h
 
     def _in_corner_window(self, t: float) -> bool:
         """Whether the surface's corner is less than ``kink_gap`` above the kink at ``t``."""
@@ -615,7 +640,8 @@ class HopperDischarge:
     def stepper(self, dt: float, *, checkpoint=None, state_getter=None,
                 state_setter=None) -> TimeStepper:
         """A fixed-step driver of the problem (its mesh motion and remeshing timed)."""
-        return TimeStepper(_TimedProblem(self.problem, self.timers, self.step_scheme),
+        return TimeStepper(_TimedProblem(self.problem, self.timers, self.step_scheme,
+                                         self.step_length),
                            StepControl(scheme=self.scheme, dt=dt),
                            checkpoint=checkpoint, state_getter=state_getter,
                            state_setter=state_setter)
@@ -690,8 +716,10 @@ class _TimedProblem:
     """Delegates to a MovingProblem and times its prepare/accept (mesh motion, remeshing)."""
 
     def __init__(self, problem: MovingProblem, timers: dict[str, float],
-                 step_scheme: Callable[[float, float, str], str]) -> None:
-        self._p, self._timers, self.step_scheme = problem, timers, step_scheme
+                 step_scheme: Callable[[float, float, str], str],
+                 step_length: Callable[[float, float, float], float]) -> None:
+        self._p, self._timers = problem, timers
+        self.step_scheme, self.step_length = step_scheme, step_length
 
     def __getattr__(self, name: str) -> Any:
         return getattr(self._p, name)

@@ -45,23 +45,25 @@ X = A - A_L and Z = B - B_L have zero column sums and ``(Z c_old - X c_H)_i = su
 its interior part: no CFL condition. For a pair c, 1 - c (one species eliminated) the fluxes of
 1 - c are minus those of c (Z - X = -(D + D_B) is symmetric): sum c = 1 stays exact.
 
-Guaranteed: u_min_i <= c_hat_i <= u_max_i; sum_i m_i c_hat_i = sum_i m_i c_tilde_i to round-off
-(the correction is antisymmetric; the solve then balances mass like the high-order step, the
-outflow terms included, so a budget of the high-order scheme closes); alpha = 1 everywhere gives
-c = c_H exactly. With A_L an M-matrix, lo <= c <= hi if B_L >= 0 (m_i/dt >= (E_B)_i at outflow
-nodes) and ``lo r_i <= s_i <= hi r_i`` at every node, r = (A_L - B_L) 1 (with lo = 0: s >= 0).
-Not guaranteed: B_L >= 0 at large steps, that source condition (feed and bed data satisfy its
-lower side; its upper side, the bound of 1 - c, fails where a compressive segregation velocity
-gives K negative row sums: :func:`source_excess` measures it), and anything about the iteration
-that produced A (Picard/Newton linearisation point). Known weakness (measured on the modulated
-heap): at large local CFL numbers the implicit solve weights the limited predictor by m_i/dt
-only, so where alpha < 1 the result can be far from c_H (up to 0.1-0.4 in fig. 4.2's thin
-surface cells), i.e. more diffusive than the SUPG step.
-
-The arithmetic is rank-local on the owned rows of the operator, vectorised over the matrix
-entries (:class:`Stencil`); only nodal vectors cross ranks (:meth:`Stencil.gather`). The
-modulated heap's layer model (eq. 4.3 of the seed, ch. 4; ``numerics.limiter = "fct"``,
-:class:`femseg.scenes.modulated_heap.LayerProblem`) corrects each step's SUPG solution with it.
+Guaranteed: sum_i m_i c_hat_i = sum_i m_i c_tilde_i to round-off (the correction is
+antisymmetric; the solve then balances mass like the high-order step, the outflow terms
+included, so a budget of the high-order scheme closes); alpha = 1 everywhere gives c = c_H
+exactly; if c_tilde is within [lo, hi], then u_min_i <= c_hat_i <= u_max_i. For backward Euler
+(c_tilde = c_old, B_L = M_L/dt) with A_L an M-matrix and the source condition
+``lo r_i <= s_i <= hi r_i``, r = A_L 1 - M_L 1/dt, also lo <= c <= hi.
+Not guaranteed under Crank–Nicolson: B_L >= 0 fails where the old-level outflow weight exceeds
+m_i/dt (measured by review on the modulated heap's bottom nodes: min dt (B_L)_i/m_i = -1.95 for
+fig. 4.2 at 80 x 40, -2.6 for fig. 4.3 at 64 x 96, where c_tilde reaches -1.3), and even with
+B_L >= 0 the upper bound needs the local bounds scaled by dt (B_L)_i/m_i at outflow nodes, which
+is not done (a 1-D CN step with the other conditions met reached 1.055). Then the bounds of a
+run are what its own check measures, not a property of the scheme. Not guaranteed either: the
+source condition's upper side (the bound of 1 - c) where a compressive segregation velocity
+gives K negative row sums (:func:`source_excess` measures it), and anything about the iteration
+that produced A. Each species is limited on its own: sum c = 1 is kept only for one species with
+the eliminated closure (the modulated heap refuses other uses). Known weakness (measured on the
+modulated heap): at large local CFL numbers the implicit solve weights the limited predictor by
+m_i/dt only, so where alpha < 1 the result can be far from c_H, i.e. more diffusive than the
+SUPG step (fig. 4.2's deposit error 5x: BENCHMARKS.md).
 """
 
 from __future__ import annotations

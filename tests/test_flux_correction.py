@@ -10,6 +10,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spl
 from mpi4py import MPI
 
+import femseg.flux_correction as fc
 from femseg.config import validate
 from femseg.errors import FemsegError
 from femseg.flux_correction import fct_step, scipy_stencil, scipy_values, source_excess
@@ -186,3 +187,49 @@ def test_unknown_limiter_names_the_field():
         validate({"phase": FIG43_FAST, "numerics": {"limiter": "foo"}}, mh.SCHEMA)
     assert err.value.field == "numerics.limiter"
     assert "fct" in str(err.value)
+
+
+def _limited_steps(problem: mh.LayerProblem, steps: int, phase_dt: float = 0.05) -> None:
+    problem.set_state(problem.mixed())
+    for k in range(steps):
+        problem.prepare(k * phase_dt, phase_dt, "cn")
+        problem.solve()
+        problem.accept((k + 1) * phase_dt)
+
+
+def test_limited_steps_close_the_layer_budget():
+    """Mass held by the layer = fed - deposited + eroded after limited CN steps (the
+    correction is antisymmetric and the low-order solve keeps the booked outflow): measured
+    residual 1e-16 relative to the fed volume; the limiter acted."""
+    problem = _layer("fct", nx=16, nz=12)
+    m0 = problem.masses(problem.mixed())
+    _limited_steps(problem, 8)
+    b = problem.budget
+    residual = problem.masses(problem.C_old) - m0 - (b["fed"] - b["deposited"] + b["eroded"])
+    assert np.abs(residual).max() < 1e-10 * np.abs(b["fed"]).max()
+    assert problem.comm.allreduce(float(problem._fct.last.alpha.min()), op=MPI.MIN) < 0.99
+
+
+def test_limited_step_is_near_the_high_order_step_where_that_is_bounded(monkeypatch):
+    """fig. 4.3's slow phase (Lambda = 0.067, Pe = 60) from the mixed state: the unlimited
+    SUPG steps stay in [0, 1]; the limited steps stay nearer to them than the low-order steps
+    (alpha = 0). Measured at 16 x 12: max |fct - SUPG| = 0.010, max |low - SUPG| = 0.026 (the
+    limiter is diffusive where it acts: README, Known limitations)."""
+    def run(limiter: str) -> tuple[np.ndarray, MPI.Comm]:
+        problem = _layer(limiter, nx=16, nz=12)
+        problem.set_state(problem.mixed())
+        for k in range(6):
+            t = 1.0 + k * 0.05  # the slow phase of the cycle (tau_f = 1)
+            problem.prepare(t, 0.05, "cn")
+            problem.solve()
+            problem.accept(t + 0.05)
+        return problem.C[: problem.n_owned, 0].copy(), problem.comm
+
+    supg, comm = run("none")
+    fct, _ = run("fct")
+    monkeypatch.setattr(fc, "zalesak", lambda f, *args, **kwargs: np.zeros_like(f))
+    low, _ = run("fct")
+    d_fct = comm.allreduce(float(np.abs(fct - supg).max(initial=0.0)), op=MPI.MAX)
+    d_low = comm.allreduce(float(np.abs(low - supg).max(initial=0.0)), op=MPI.MAX)
+    assert d_low > 1e-3
+    assert d_fct < 0.5 * d_low

@@ -755,6 +755,12 @@ class LayerProblem:
         self.propagating = flux is not None
         self.comm = comm
         self.n = model.n
+        if numerics.limiter == "fct" and (self.n != 2 or numerics.closure != "eliminate"):
+            # each species is limited on its own: with more species or all of them solved,
+            # sum c is not kept (measured: three species, closure all, 2.2e-2 after 20 steps)
+            raise FemsegError("numerics.limiter", f"flux correction needs two species with "
+                              f"the eliminated closure (got {self.n} species, closure "
+                              f"{numerics.closure!r})", "'none' for this mixture")
         nx, nz = numerics.nx, numerics.nz
         self.domain: Domain = rectangle_domain(comm, [[0.0, -1.0], [1.0, 0.0]], [nx, nz])
         dom = self.domain

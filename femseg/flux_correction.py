@@ -77,9 +77,9 @@ from petsc4py import PETSc
 
 from femseg.errors import FemsegError
 
-__all__ = ["FctStep", "PetscFct", "Stencil", "antidiffusive_fluxes", "discrete_upwinding",
-           "fct_step", "local_bounds", "low_order", "petsc_stencil", "petsc_values",
-           "scipy_stencil", "scipy_values", "source_excess", "zalesak"]
+__all__ = ["FctStep", "PetscFct", "SpeciesFct", "Stencil", "antidiffusive_fluxes",
+           "discrete_upwinding", "fct_step", "local_bounds", "low_order", "petsc_stencil",
+           "petsc_values", "scipy_stencil", "scipy_values", "source_excess", "zalesak"]
 
 
 @dataclass(frozen=True, slots=True)
@@ -365,8 +365,17 @@ class PetscFct:
         ``c_old``, ``c_high`` and ``m_lumped`` are owned arrays; ``out`` has A's layout.
         """
         st = self.stencil
-        step = fct_step(st, petsc_values(A, st), petsc_values(B, st), petsc_values(M, st),
-                        m_lumped, dt, c_old, c_high, b.getArray(readonly=True), lo=lo, hi=hi)
+        self.solve_values(petsc_values(A, st), petsc_values(B, st), petsc_values(M, st),
+                          m_lumped, dt, c_old, c_high, b, out, lo=lo, hi=hi)
+
+    def solve_values(self, a: tuple[np.ndarray, np.ndarray], b_old: tuple[np.ndarray, np.ndarray],
+                     m_c: tuple[np.ndarray, np.ndarray], m_lumped: np.ndarray, dt: float,
+                     c_old: np.ndarray, c_high: np.ndarray, b: PETSc.Vec, out: PETSc.Vec, *,
+                     lo: float = 0.0, hi: float = 1.0) -> None:
+        """:meth:`solve` with the operators' entries given (:func:`petsc_values`): a mass
+        shared by several solves is read once."""
+        step = fct_step(self.stencil, a, b_old, m_c, m_lumped, dt, c_old, c_high,
+                        b.getArray(readonly=True), lo=lo, hi=hi)
         self.A_low.setValuesCSR(self._indptr, self._cols, step.a_low)
         self.A_low.assemble()
         self.rhs.array[:] = step.rhs
@@ -377,3 +386,89 @@ class PetscFct:
                               f"(reason {self.ksp.getConvergedReason()})",
                               "a smaller dt, or limiter = 'none'")
         self.last = step
+
+
+class SpeciesFct:
+    """FEM-FCT of the species steps of a :class:`femseg.species.SpeciesSystem` (split assembly,
+    ``limiter = "fct"``): each species of eq. (5.1) limited to [0, 1] within its local bounds.
+
+    The forms are those of :func:`femseg.forms.transport.species_step_form`; on a moving mesh
+    both levels are mapped to the step's assembly configuration, so A holds the new level's mass
+    J_new M and b the old level's J_old M. M_C = dt dL_euler/dc_old is the latter (Galerkin on
+    the old level's Jacobian plus the SUPG time term), assembled once per step (:meth:`begin`);
+    A - M_C/dt then holds theta K and the volume change (J_new - J_old) M/dt, which the
+    splitting treats as part of the operator (it is exact for any A, B, M_C). The lumped mass
+    is the column sums of M_C (so Y = M_C - M_L has zero column sums and the fluxes are
+    antisymmetric: each species' mass is exact). B = dL/dc_old per species (Crank–Nicolson: it
+    holds the species' old segregation sum); backward Euler: B = M_C/dt.
+
+    Args:
+        V, terms, data, dt, mass, mass_old: the system's space, terms, data, step Constant and
+            mass weights (:class:`femseg.species.SpeciesSystem`).
+        prefix: options prefix of the low-order solve.
+    """
+
+    def __init__(self, V, terms, data, dt, mass, mass_old, *, prefix: str) -> None:
+        import ufl
+        from dolfinx import fem
+        from dolfinx.fem import petsc as fem_petsc
+
+        from femseg.forms.transport import species_step_form
+
+        self._fem, self._fem_petsc, self._ufl = fem, fem_petsc, ufl
+        self.V, self.data, self.dt, self.prefix = V, data, dt, prefix
+        L_euler = species_step_form(V, terms, data, scheme="euler", dt=dt, mass=mass,
+                                    mass_old=mass_old, split=True)[2]
+        self._trial = ufl.TrialFunction(V)
+        self._mass = fem.form(dt * ufl.derivative(L_euler, data.c_old, self._trial))
+        self.M = fem_petsc.create_matrix(self._mass)
+        self.petsc: list = [self.M]
+        self._old: dict[str, tuple] = {}
+        self._fct: PetscFct | None = None
+        self._m_c: tuple[np.ndarray, np.ndarray] | None = None
+        self.m_lumped: np.ndarray | None = None
+        self.out = fem.Function(V)
+
+    def _assemble(self, A: PETSc.Mat, form) -> PETSc.Mat:
+        A.zeroEntries()
+        self._fem_petsc.assemble_matrix(A, form)
+        A.assemble()
+        return A
+
+    def begin(self) -> None:
+        """Assemble M_C and the lumped mass of this step (the mesh where the step assembles)."""
+        from femseg.linear import default_petsc_options
+
+        self._assemble(self.M, self._mass)
+        if self._fct is None:
+            self._fct = PetscFct(self.M, default_petsc_options(self.M.getComm().size,
+                                                               kind="direct"), self.prefix)
+            self.petsc.extend(self._fct.petsc_objects())
+        self._m_c = petsc_values(self.M, self._fct.stencil)
+        self.m_lumped = self._fct.stencil.row_sum(self._m_c[1])  # column sums of M_C
+
+    def _old_values(self, scheme: str, L) -> tuple[np.ndarray, np.ndarray]:
+        dt = float(self.dt.value)
+        if scheme == "euler":
+            return self._m_c[0] / dt, self._m_c[1] / dt
+        if scheme not in self._old:
+            form = self._fem.form(self._ufl.derivative(L, self.data.c_old, self._trial))
+            self._old[scheme] = (form, self._fem_petsc.create_matrix(form))
+            self.petsc.append(self._old[scheme][1])
+        form, B = self._old[scheme]
+        return petsc_values(self._assemble(B, form), self._fct.stencil)
+
+    def limit(self, scheme: str, L, A: PETSc.Mat, b: PETSc.Vec, c_old: np.ndarray,
+              c_high: np.ndarray) -> np.ndarray:
+        """The limited solution of ``A c = b`` towards ``c_high`` (owned ``c_old``, ``c_high``;
+        the species' data loaded); local array with ghosts.
+
+        Raises:
+            FemsegError: if the low-order solve diverges.
+        """
+        st = self._fct.stencil
+        self._fct.solve_values(petsc_values(A, st), self._old_values(scheme, L), self._m_c,
+                               self.m_lumped, float(self.dt.value), c_old, c_high, b,
+                               self.out.x.petsc_vec)
+        self.out.x.scatter_forward()
+        return self.out.x.array.copy()

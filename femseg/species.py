@@ -107,6 +107,9 @@ class SpeciesSystem:
             0.20 s in bench_species_closure), so the default is off.
         precondition_with_base: build the iterative preconditioner once per step from the shared
             operator (split assembly, Krylov solvers only).
+        limiter: ``"none"`` or ``"fct"``: every solved species of every step flux-corrected
+            after the Picard sweeps (:class:`femseg.flux_correction.SpeciesFct`, Kuzmin's
+            FEM-FCT; :meth:`_limited`); split assembly without precomputed maps only.
         precompute_segregation: form both sides of every species step from precomputed linear
             maps of the segregation sums (:class:`~femseg.segregation_operator.PrecomputedStep`):
             no assembly after set-up, the shared parts re-assembled only when dt changes. Valid
@@ -136,6 +139,7 @@ class SpeciesSystem:
         split: bool = False,
         precondition_with_base: bool = False,
         precompute_segregation: bool = False,
+        limiter: str = "none",
     ) -> None:
         self.closure = require_choice("numerics.closure", closure, ("all", "eliminate"))
         require_choice("numerics.scheme", scheme, SCHEMES)
@@ -206,6 +210,17 @@ class SpeciesSystem:
         self._rhs: list = []  # per-species right-hand sides (split assembly)
         release_when_dropped(self, self.comm, self._rhs)
         self._solvers: dict[str, LinearSolver] = {}
+        self.limiter = require_choice("numerics.limiter", limiter, ("none", "fct"))
+        self._fct = None
+        if limiter == "fct":
+            if not self.split or precompute_segregation:
+                raise FemsegError("numerics.limiter", "the flux correction needs split assembly "
+                                  "without precomputed maps", "none")
+            from femseg.flux_correction import SpeciesFct
+
+            self._fct = SpeciesFct(V, self.terms, self.data, dt, mass, mass_old,
+                                   prefix=f"{prefix}_fct_{id(self)}_")
+            release_when_dropped(self, self.comm, self._fct.petsc)
         self.iterations: list[int] = []
         self.linear_iterations = 0
 
@@ -338,9 +353,33 @@ class SpeciesSystem:
                 f"(last max change {change:.3e}, tolerance {opts.tol:g})",
                 "a smaller step, under-relaxation < 1, or more iterations",
             )
+        if self._fct is not None:
+            C_iter = self._limited(scheme, solver, C_iter, W_old, solved)
         self.C = C_iter
         self.iterations.append(k)
         return k
+
+    def _limited(self, scheme: str, solver: LinearSolver, C_high: np.ndarray,
+                 W_old: np.ndarray | None, solved: int) -> np.ndarray:
+        """``C_high`` with every solved species flux-corrected (the eliminated one 1 - sum).
+
+        As :meth:`femseg.scenes.modulated_heap.LayerProblem._limited`: the limited step is one
+        more Picard step at the high-order state, ``A(W_H) c = b`` with W_H = (C_high S^T)_i and
+        the step's right-hand side b (old level only), its fluxes corrected towards ``C_high``;
+        with all alpha = 1 it is ``C_high`` up to the Picard residual of ``C_high``.
+        """
+        C = C_high.copy()
+        W = self.segregation_sum(C_high)
+        own = self.n_owned
+        self._fct.begin()
+        for i in range(solved):
+            self._load_species(i, W, W_old)
+            solver.update_matrix()
+            C[:, i] = self._fct.limit(scheme, self._forms[scheme][-1], solver.A, self._rhs[i],
+                                      self.C_old[:own, i], C_high[:own, i])
+        if solved < self.n:
+            C[:, -1] = 1.0 - C[:, :-1].sum(axis=1)
+        return C
 
     def advance(self) -> None:
         """Shift levels after an accepted step: C_older <- C_old <- C."""

@@ -155,6 +155,9 @@ SCHEMA = Section(
         Field("picard_max", int, default=50, lo=1),
         Field("closure", str, default="all", choices=("all", "eliminate"),
               doc="solve all n species, or n - 1 with c_n = 1 - sum (exact sum c)"),
+        Field("limiter", str, default="none", choices=("none", "fct"),
+              doc="the SUPG step as is, or every species flux-corrected after the Picard "
+                  "sweeps (FEM-FCT, femseg.flux_correction.SpeciesFct: c in [0, 1])"),
         Field("quadrature_degree", int, default=2, lo=1, hi=8),
         Field("min_angle", float, default=18.0, units="deg", lo=0.0, hi=60.0,
               doc="remesh when a corner angle falls below this"),
@@ -333,6 +336,8 @@ class HopperDischarge:
         closure: ``"all"`` (every species its own equation; with one Picard sweep sum c drifts
             by O(dt^2) between remeshes, which renormalise it) or ``"eliminate"`` (n - 1
             species, ``c_n = 1 - sum``: sum c = 1 exactly).
+        limiter: ``"none"`` or ``"fct"`` (:class:`~femseg.species.SpeciesSystem`'s flux
+            correction: each species within [0, 1] and its local bounds, its mass exact).
         remesh_at: extra times at which the mesh is rebuilt (tests, studies).
         petsc_options: KSP options of the species solves.
         comm: communicator.
@@ -353,7 +358,8 @@ class HopperDischarge:
                  supg: str = "bulk", picard: PicardOptions | None = None,
                  quadrature_degree: int = 2, min_angle_deg: float = 18.0,
                  min_area_ratio: float = 0.35, restore_volume: bool = True,
-                 closure: str = "all", remesh_at: tuple[float, ...] = (),
+                 closure: str = "all", limiter: str = "none",
+                 remesh_at: tuple[float, ...] = (),
                  petsc_options: dict | None = None,
                  comm: MPI.Comm = MPI.COMM_WORLD) -> None:
         if scheme not in ("cn", "euler"):
@@ -373,6 +379,7 @@ class HopperDischarge:
         self.picard = PicardOptions(sweeps=1) if picard is None else picard
         self.quadrature_degree = quadrature_degree
         self.closure = closure
+        self.limiter = limiter
         self.min_angle_deg, self.min_area_ratio = float(min_angle_deg), float(min_area_ratio)
         # GMRES on the true (right-preconditioned) residual: the ILU blocks differ between
         # partitions, so a preconditioned-residual test would let the ranks' results drift apart
@@ -585,7 +592,8 @@ class HopperDischarge:
         return SpeciesSystem(V, terms, segregation=self.model.segregation, scheme=self.scheme,
                              dt=fem.Constant(domain.mesh, 0.01), picard=self.picard,
                              quadrature_degree=q, prefix="hopper", split=True, closure=self.closure,
-                             precondition_with_base=True, petsc_options=self.petsc_options)
+                             precondition_with_base=True, petsc_options=self.petsc_options,
+                             limiter=self.limiter)
 
     # -- state ----------------------------------------------------------------------------------
     @property
@@ -1025,7 +1033,7 @@ def run(config: Mapping[str, Any], out: OutputDir, *, comm: MPI.Comm, quiet: boo
                                  sweeps=nm.picard_sweeps or None),
             quadrature_degree=nm.quadrature_degree, min_angle_deg=nm.min_angle,
             min_area_ratio=nm.min_area_ratio, restore_volume=nm.restore_volume,
-            closure=nm.closure, comm=comm)
+            closure=nm.closure, limiter=nm.limiter, comm=comm)
         g = model.geometry
         if fill is not None:
             C0, fill.report["handover"]["p1"] = handover(sim, fill,

@@ -1,0 +1,98 @@
+"""The hopper's flux correction (``numerics.limiter = "fct"``, femseg.flux_correction.SpeciesFct):
+bounds of eq. (5.1)'s concentrations, per-species budgets, the field of a bad value."""
+
+import dolfinx_solver  # noqa: F401  (must precede dolfinx / petsc4py)
+
+import io
+import json
+
+import numpy as np
+import pytest
+import ufl
+from dolfinx import fem
+from dolfinx import mesh as dmesh
+from mpi4py import MPI
+
+from femseg.errors import FemsegError, RunFailed
+from femseg.forms.transport import TransportTerms
+from femseg.output import OutputDir, atomic_write_bytes
+from femseg.scenes import hopper
+from femseg.species import SpeciesSystem
+from test_discharge_scene import mini
+
+
+def _sharp_state(path, z0_mm: float) -> None:
+    """A state file: only the large species above z0, only the small one below (a step)."""
+    comm = MPI.COMM_WORLD
+    x, z = np.meshgrid(np.linspace(-1.0, 121.0, 123), np.linspace(-1.0, 201.0, 405))
+    large = (z.ravel() > z0_mm).astype(float)
+    if comm.rank == 0:
+        buffer = io.BytesIO()
+        np.savez(buffer, x_mm=x.ravel(), z_mm=z.ravel(), C=np.column_stack([large, 1 - large]))
+        atomic_write_bytes(path, buffer.getvalue())
+    comm.barrier()
+
+
+def _run(config, out_path) -> dict:
+    """The summary of a run, failed or not (a failed run keeps its summary)."""
+    out = OutputDir.create(out_path, comm=MPI.COMM_WORLD)
+    try:
+        hopper.run(config, out, comm=MPI.COMM_WORLD, quiet=True)
+    except RunFailed:
+        pass
+    return json.loads((out_path / "summary.json").read_text())
+
+
+def test_sharp_state_leaves_the_bounds_without_the_limiter_not_with_it(mpi_tmp_path):
+    """A step between the species at z = 100 mm, 0.3 s of discharge (closure "eliminate": sum c
+    exact): the SUPG step over- and undershoots by 0.17, the limited one stays in [0, 1] to
+    round-off and the solver's tolerance; both close the per-species budgets."""
+    path = mpi_tmp_path / "sharp.npz"
+    _sharp_state(path, 100.0)
+    runs = {}
+    for limiter in ("none", "fct"):
+        config = mini(initial={"state": "file", "file": str(path)},
+                      numerics={"limiter": limiter, "closure": "eliminate"},
+                      run={"t_end": 0.3, "times": [0.0]})
+        runs[limiter] = _run(config, mpi_tmp_path / limiter)
+    none, fct = runs["none"]["concentration"], runs["fct"]["concentration"]
+    assert none["min"] < -0.05 and none["max"] > 1.05
+    assert runs["none"]["status"] == "failed"
+    assert fct["min"] > -1e-6 and fct["max"] < 1.0 + 1e-6
+    assert runs["fct"]["status"] == "complete"
+    for s in runs.values():
+        assert s["budget"]["worst"] < 1e-6
+        assert s["sum_drift"] < 1e-12
+
+
+def test_every_species_limited_budgets_close_bounds_hold(mpi_tmp_path):
+    """closure "all": each species limited on its own keeps its volume exactly (antisymmetric
+    fluxes) and [0, 1]; the run's own checks of bounds and budgets pass (sum c is not exact:
+    the species' corrections differ, so it is not asserted)."""
+    s = _run(mini(numerics={"limiter": "fct"}, run={"t_end": 1.0, "times": [0.0]}),
+             mpi_tmp_path / "all")
+    assert s["checks"]["budget"]["ok"] and s["budget"]["worst"] < 1e-6
+    assert s["checks"]["bounds"]["ok"]
+    assert 0.0 <= s["concentration"]["min"] and s["concentration"]["max"] <= 1.0
+    initial, left = np.asarray(s["budget"]["initial"]), np.asarray(s["budget"]["in_hopper"])
+    assert np.all(left < initial)  # material did leave: the budget is not a trivial one
+
+
+def test_bad_limiter_names_the_field(mpi_tmp_path):
+    out = OutputDir.create(mpi_tmp_path / "bad", comm=MPI.COMM_WORLD)
+    with pytest.raises(FemsegError, match="^numerics[.]limiter"):
+        hopper.run(mini(numerics={"limiter": "foo"}), out, comm=MPI.COMM_WORLD, quiet=True)
+
+
+@pytest.mark.parametrize(("limiter", "split"), [("foo", True), ("fct", False)])
+def test_species_system_refuses_a_limiter_it_cannot_apply(limiter, split):
+    """The correction reads the split step's right-hand sides: without split assembly (or with
+    an unknown name) the system refuses it, naming the field."""
+    msh = dmesh.create_unit_square(MPI.COMM_WORLD, 4, 4)
+    V = fem.functionspace(msh, ("Lagrange", 1))
+    terms = TransportTerms(velocity=ufl.as_vector((1.0, 0.0)), shear_rate=1.0,
+                           normal=ufl.as_vector((0.0, 1.0)), diffusivity=fem.Constant(msh, 0.01),
+                           dx=ufl.dx(msh), ds=ufl.ds(msh), supg="off")
+    with pytest.raises(FemsegError, match="^numerics[.]limiter"):
+        SpeciesSystem(V, terms, segregation=np.array([[0.0, 1.0], [-1.0, 0.0]]), scheme="euler",
+                      dt=fem.Constant(msh, 0.1), split=split, limiter=limiter)

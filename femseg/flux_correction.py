@@ -402,6 +402,12 @@ class SpeciesFct:
     antisymmetric: each species' mass is exact). B = dL/dc_old per species (Crank–Nicolson: it
     holds the species' old segregation sum); backward Euler: B = M_C/dt.
 
+    Each species is limited on its own (its own alpha and low-order operator), so with the
+    system's ``closure = "all"`` sum c = 1 is not kept (fig. 5.10: drift 0.029); with
+    ``"eliminate"`` it is exact. The upper bound of a species is not guaranteed where its
+    segregation velocity is compressive (:func:`source_excess`): measured 1 + 2.1e-7 on the small
+    hopper's sharp state (tests/test_hopper_limiter.py).
+
     Args:
         V, terms, data, dt, mass, mass_old: the system's space, terms, data, step Constant and
             mass weights (:class:`femseg.species.SpeciesSystem`).

@@ -26,7 +26,10 @@ requires it (smallest angle, area ratio), and at the events of the geometry: whe
 interface's wall end reaches the wall kink, when the surface's corner comes within ``kink_gap``
 of it (the corner's window: no quality remesh inside, crossed in one step) and just before the
 surface reaches it (the switch to the converging section). The steps from ``h_layer`` above the
-kink to the switch are backward Euler (:meth:`HopperDischarge.step_scheme`). Each rebuild
+kink to the switch are backward Euler (:meth:`HopperDischarge.step_scheme`).
+``numerics.limiter = "fct"`` flux-corrects every species step (FEM-FCT,
+:class:`femseg.flux_correction.SpeciesFct`: c in [0, 1], each species' volume exact; use it
+with ``closure = "eliminate"``: the species limited one by one do not keep sum c = 1). Each rebuild
 moves the species by P1 interpolation with their volumes restored
 (``numerics.restore_volume``; the defect before restoring is reported).
 

@@ -51,12 +51,14 @@ included, so a budget of the high-order scheme closes); alpha = 1 everywhere giv
 exactly; if c_tilde is within [lo, hi], then u_min_i <= c_hat_i <= u_max_i. For backward Euler
 (c_tilde = c_old, B_L = M_L/dt) with A_L an M-matrix and the source condition
 ``lo r_i <= s_i <= hi r_i``, r = A_L 1 - M_L 1/dt, also lo <= c <= hi.
-Not guaranteed under Crank–Nicolson: B_L >= 0 fails where the old-level outflow weight exceeds
-m_i/dt (measured by review on the modulated heap's bottom nodes: min dt (B_L)_i/m_i = -1.95 for
-fig. 4.2 at 80 x 40, -2.6 for fig. 4.3 at 64 x 96, where c_tilde reaches -1.3), and even with
-B_L >= 0 the upper bound needs the local bounds scaled by dt (B_L)_i/m_i at outflow nodes, which
-is not done (a 1-D CN step with the other conditions met reached 1.055). Then the bounds of a
-run are what its own check measures, not a property of the scheme. Not guaranteed either: the
+Crank–Nicolson: B_L >= 0 needs the old level's outflow weight not to exceed m_i/dt. The
+modulated heap's layer therefore takes its deposit (the outflow through the layer bottom)
+implicitly when it limits (``LayerProblem._outflow_theta``): then E_B = 0, B_L = M_L/dt,
+c_tilde = c_old, and the bounds hold as for backward Euler (measured dt (B_L)_i/m_i = 1.000 at
+every node of fig. 4.2 at 80 x 40; with a Crank–Nicolson outflow it was -1.95 at its bottom
+nodes and -2.6 for fig. 4.3, where c_tilde reached -1.3, and the upper bound would also need the
+local bounds scaled by dt (B_L)_i/m_i at outflow nodes: a 1-D CN step with the other conditions
+met reached 1.055). Not guaranteed either: the
 source condition's upper side (the bound of 1 - c) where a compressive segregation velocity
 gives K negative row sums (:func:`source_excess` measures it), and anything about the iteration
 that produced A. Each species is limited on its own: sum c = 1 is kept only for one species with

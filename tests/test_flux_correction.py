@@ -233,3 +233,17 @@ def test_limited_step_is_near_the_high_order_step_where_that_is_bounded(monkeypa
     d_low = comm.allreduce(float(np.abs(low - supg).max(initial=0.0)), op=MPI.MAX)
     assert d_low > 1e-3
     assert d_fct < 0.5 * d_low
+
+
+def test_limited_crank_nicolson_step_has_the_backward_euler_predictor():
+    """With the limiter the layer's deposit (bottom outflow) is implicit, so the old-level
+    low-order operator is B_L = M_L/dt at every node (the bounds' precondition; with a
+    Crank-Nicolson outflow dt (B_L)_i/m_i was -1.95 at fig. 4.2's bottom nodes)."""
+    problem = _layer("fct", nx=16, nz=12)
+    _limited_steps(problem, 6)  # the first startup_steps = 4 are backward Euler
+    assert problem._step_info["scheme"] == "cn"
+    step, stencil = problem._fct.last, problem._fct.stencil
+    b_low = stencil.row_sum(step.a_low) - step.bound_rows  # B_L 1 = A_L 1 - (A_L - B_L) 1
+    ratio = b_low * float(problem.dt.value) / problem._m_lumped
+    worst = problem.comm.allreduce(float(np.abs(ratio - 1.0).max(initial=0.0)), op=MPI.MAX)
+    assert worst < 1e-9

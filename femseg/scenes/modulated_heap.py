@@ -936,7 +936,7 @@ class LayerProblem:
             dx=self._dx, ds=self._ds, inflow=(self._left,), supg="bulk", supg_time_term=False)
         a_base, a_seg, L = species_step_form(self.V, terms, self.data, scheme=scheme,
                                              dt=self.dt, split=True)
-        theta = 0.5 if scheme == "cn" else 1.0
+        theta = self._outflow_theta(scheme)
         c, v = ufl.TrialFunction(self.V), ufl.TestFunction(self.V)
         un = ufl.dot(self.flow.velocity, ufl.FacetNormal(self.V.mesh))
         up, um = ufl.max_value(un, 0.0), ufl.min_value(un, 0.0)
@@ -969,6 +969,16 @@ class LayerProblem:
             self._petsc.extend(self._vectors)
         self._ops[key] = ops
         return ops
+
+    def _outflow_theta(self, scheme: str) -> float:
+        """Implicit weight of the deposit (the outflow through the layer bottom): the scheme's,
+        except 1 with the flux correction, whose bounds need the old level's outflow weight
+        not to exceed m_i/dt (femseg.flux_correction, "Guaranteed"): with a Crank-Nicolson
+        outflow it did at every bottom node of figs. 4.2 and 4.3 (min dt (B_L)_i/m_i = -1.95,
+        -2.6)."""
+        if self.numerics.limiter == "fct":
+            return 1.0
+        return 0.5 if scheme == "cn" else 1.0
 
     def _limiter_forms(self, ops: _Operators, terms: TransportTerms, L: ufl.Form) -> None:
         """The consistent mass M_C (Galerkin + SUPG: what the step's A and b hold) and the
@@ -1244,7 +1254,7 @@ class LayerProblem:
         """Accept the step: ledger, budget, time; shift the levels."""
         info = self._step_info
         dt, phase = info["dt"], info["phase"]
-        theta = 0.5 if info["scheme"] == "cn" else 1.0
+        theta = self._outflow_theta(info["scheme"])
         c_new = self.bottom_values(self.C)
         c_old = self.bottom_values(self.C_old)
         w_plus = info["w_plus"]

@@ -65,17 +65,24 @@ def test_sharp_state_leaves_the_bounds_without_the_limiter_not_with_it(mpi_tmp_p
         assert s["sum_drift"] < 1e-12
 
 
-def test_every_species_limited_budgets_close_bounds_hold(mpi_tmp_path):
-    """closure "all": each species limited on its own keeps its volume exactly (antisymmetric
-    fluxes) and [0, 1]; the run's own checks of bounds and budgets pass (sum c is not exact:
-    the species' corrections differ, so it is not asserted)."""
-    s = _run(mini(numerics={"limiter": "fct"}, run={"t_end": 1.0, "times": [0.0]}),
-             mpi_tmp_path / "all")
-    assert s["checks"]["budget"]["ok"] and s["budget"]["worst"] < 1e-6
-    assert s["checks"]["bounds"]["ok"]
+def test_limited_discharge_budgets_close_bounds_hold(mpi_tmp_path):
+    """A limited discharge of the mixed start: each species keeps its volume exactly
+    (antisymmetric fluxes), the run's own checks of bounds, sum c and budgets pass."""
+    s = _run(mini(numerics={"limiter": "fct", "closure": "eliminate"},
+                  run={"t_end": 1.0, "times": [0.0]}), mpi_tmp_path / "mixed")
+    assert s["status"] == "complete"
+    assert s["budget"]["worst"] < 1e-6
     assert 0.0 <= s["concentration"]["min"] and s["concentration"]["max"] <= 1.0
     initial, left = np.asarray(s["budget"]["initial"]), np.asarray(s["budget"]["in_hopper"])
     assert np.all(left < initial)  # material did leave: the budget is not a trivial one
+
+
+def test_limiter_with_every_species_solved_is_refused(mpi_tmp_path):
+    """closure "all" with fct: species limited one by one do not keep sum c (fig. 5.10: drift
+    0.029): refused before the run, naming the field and the closure to use."""
+    out = OutputDir.create(mpi_tmp_path / "all", comm=MPI.COMM_WORLD)
+    with pytest.raises(FemsegError, match="^numerics[.]limiter.*eliminate"):
+        hopper.run(mini(numerics={"limiter": "fct"}), out, comm=MPI.COMM_WORLD, quiet=True)
 
 
 def test_bad_limiter_names_the_field(mpi_tmp_path):

@@ -28,8 +28,11 @@ of it (the corner's window: no quality remesh inside, crossed in one step) and j
 surface reaches it (the switch to the converging section). The steps from ``h_layer`` above the
 kink to the switch are backward Euler (:meth:`HopperDischarge.step_scheme`).
 ``numerics.limiter = "fct"`` flux-corrects every species step (FEM-FCT,
-:class:`femseg.flux_correction.SpeciesFct`: c in [0, 1], each species' volume exact; use it
-with ``closure = "eliminate"``: the species limited one by one do not keep sum c = 1). Each rebuild
+:class:`femseg.flux_correction.SpeciesFct`: each species' volume exact, its local bounds kept by
+the correction; it needs ``closure = "eliminate"``, since species limited one by one do not keep
+sum c = 1). The bounds are not guaranteed for the eliminated species (1 - sum of the others) nor
+at the outlet under Crank–Nicolson (its old-level outflow weight: femseg.flux_correction): the
+run's own check measures them. Each rebuild
 moves the species by P1 interpolation with their volumes restored
 (``numerics.restore_volume``; the defect before restoring is reported).
 
@@ -160,7 +163,8 @@ SCHEMA = Section(
               doc="solve all n species, or n - 1 with c_n = 1 - sum (exact sum c)"),
         Field("limiter", str, default="none", choices=("none", "fct"),
               doc="the SUPG step as is, or every species flux-corrected after the Picard "
-                  "sweeps (FEM-FCT, femseg.flux_correction.SpeciesFct: c in [0, 1])"),
+                  "sweeps (FEM-FCT, femseg.flux_correction.SpeciesFct; needs closure = "
+                  "eliminate)"),
         Field("quadrature_degree", int, default=2, lo=1, hi=8),
         Field("min_angle", float, default=18.0, units="deg", lo=0.0, hi=60.0,
               doc="remesh when a corner angle falls below this"),
@@ -1019,6 +1023,12 @@ def run(config: Mapping[str, Any], out: OutputDir, *, comm: MPI.Comm, quiet: boo
         _refuse_heights_above(p.run.heights, float(model.geometry.z_c(0.0)) / MM)
         if init.state == "file" and init.file is None:
             raise FemsegError("initial.file", "required for state = file", "a path")
+        if p.numerics.limiter == "fct" and p.numerics.closure != "eliminate":
+            # each species is limited on its own: the corrections do not sum to zero (fig. 5.10
+            # with closure "all": sum c drift 0.029, over the 1e-3 limit)
+            raise FemsegError("numerics.limiter", "flux correction needs closure = "
+                              "\"eliminate\" (sum c = 1 exact); got closure = "
+                              f"{p.numerics.closure!r}", "closure = \"eliminate\" with fct")
         fill = None
         if p.fill is not None:
             if init.state == "file":

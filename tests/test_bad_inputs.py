@@ -373,6 +373,9 @@ MODULATED_CASES = {
     "propagating-feed-unknown": Case(TRACE, {"feed.kind": "square"}, allowed="sine",
                                      cwd_root=True),
     "propagating-feed-dt-zero": Case(TRACE, {"feed.dt": 0.0}, allowed=POS, cwd_root=True),
+    "propagating-snapshot-after-trace": Case(
+        TRACE, {"run.snapshots": [10.0, 500.0]}, field="run.snapshots[1]",
+        allowed="(the end of the feed)", cwd_root=True),
     "propagating-t_end-negative": Case(TRACE, {"feed.t_end": -45.0}, allowed=POS,
                                        cwd_root=True),
     "propagating-trace-missing": Case(

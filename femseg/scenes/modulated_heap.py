@@ -295,7 +295,8 @@ SCHEMA = Section(
         Field("initial", str, default="steady", choices=("steady", "mixed"),
               doc="start from the steady state of the feed before t = 0, or a mixed layer"),
         Field("snapshots", list[float], default=[0.0], lo=0.0,
-              doc="layer-field output times in cycles"),
+              doc="layer-field output times: cycles of a periodic feed, s of another "
+                  "(ramp, trace)"),
         Field("checkpoint_every", int, default=500, lo=1, doc="steps between checkpoints"),
         Field("bed_depth", float, default=20.0, lo=0.0,
               doc="propagating model: initial deposit thickness in delta (what can erode)"),
@@ -1528,11 +1529,12 @@ class _Setup:
     info: dict[str, Any]
 
 
-def _refuse_late_snapshots(snapshots: Sequence[float], last: float, allowed: str) -> None:
+def _refuse_late_snapshots(snapshots: Sequence[float], last: float, allowed: str, *,
+                           unit: str = "cycles") -> None:
     """A snapshot after the end of the run is bad input (it would never be written)."""
     for i, s in enumerate(snapshots):
         if s > last * (1.0 + 1e-12):
-            raise FemsegError(f"run.snapshots[{i}]", f"{s:g} cycles is after the end of the run",
+            raise FemsegError(f"run.snapshots[{i}]", f"{s:g} {unit} is after the end of the run",
                               allowed)
 
 
@@ -1557,6 +1559,9 @@ def _setup_propagating(p: Params, model: ModulatedModel, comm: MPI.Comm) -> _Set
     if isinstance(feed, CyclicFeed):
         _refuse_late_snapshots(p.run.snapshots, t_end_phys / feed.period,
                                f"<= {t_end_phys / feed.period:g} cycles (the end of the feed)")
+    else:
+        _refuse_late_snapshots(p.run.snapshots, t_end_phys,
+                               f"<= {t_end_phys:g} s (the end of the feed)", unit="s")
     deltas = {ph.delta for ph in model.phases if ph.delta is not None}
     delta = p.heap.delta or (deltas.pop() if len(deltas) == 1 else 10.0 * model.d_bar)
     A, C = _front_parameters(p, model.L)

@@ -216,6 +216,9 @@ class SpeciesSystem:
             if not self.split or precompute_segregation:
                 raise FemsegError("numerics.limiter", "the flux correction needs split assembly "
                                   "without precomputed maps", "none")
+            if scheme not in ("euler", "cn"):
+                raise FemsegError("numerics.limiter", f"the flux correction has no {scheme!r} "
+                                  "step", "scheme euler or cn")
             from femseg.flux_correction import SpeciesFct
 
             self._fct = SpeciesFct(V, self.terms, self.data, dt, mass, mass_old,
@@ -354,6 +357,9 @@ class SpeciesSystem:
                 "a smaller step, under-relaxation < 1, or more iterations",
             )
         if self._fct is not None:
+            if scheme not in ("euler", "cn"):
+                raise FemsegError("numerics.limiter", f"the flux correction has no {scheme!r} "
+                                  "step", "scheme euler or cn")
             C_iter = self._limited(scheme, solver, C_iter, W_old, solved)
         self.C = C_iter
         self.iterations.append(k)

@@ -13,6 +13,7 @@ from dolfinx import fem
 from dolfinx import mesh as dmesh
 from mpi4py import MPI
 
+import femseg.flux_correction as fc
 from femseg.errors import FemsegError, RunFailed
 from femseg.forms.transport import TransportTerms
 from femseg.output import OutputDir, atomic_write_bytes
@@ -52,7 +53,7 @@ def test_sharp_state_leaves_the_bounds_without_the_limiter_not_with_it(mpi_tmp_p
     runs = {}
     for limiter in ("none", "fct"):
         config = mini(initial={"state": "file", "file": str(path)},
-                      numerics={"limiter": limiter, "closure": "eliminate"},
+                      numerics={"limiter": limiter, "closure": "eliminate", "scheme": "euler"},
                       run={"t_end": 0.3, "times": [0.0]})
         runs[limiter] = _run(config, mpi_tmp_path / limiter)
     none, fct = runs["none"]["concentration"], runs["fct"]["concentration"]
@@ -68,7 +69,7 @@ def test_sharp_state_leaves_the_bounds_without_the_limiter_not_with_it(mpi_tmp_p
 def test_limited_discharge_budgets_close_bounds_hold(mpi_tmp_path):
     """A limited discharge of the mixed start: each species keeps its volume exactly
     (antisymmetric fluxes), the run's own checks of bounds, sum c and budgets pass."""
-    s = _run(mini(numerics={"limiter": "fct", "closure": "eliminate"},
+    s = _run(mini(numerics={"limiter": "fct", "closure": "eliminate", "scheme": "euler"},
                   run={"t_end": 1.0, "times": [0.0]}), mpi_tmp_path / "mixed")
     assert s["status"] == "complete"
     assert s["budget"]["worst"] < 1e-6
@@ -77,12 +78,49 @@ def test_limited_discharge_budgets_close_bounds_hold(mpi_tmp_path):
     assert np.all(left < initial)  # material did leave: the budget is not a trivial one
 
 
-def test_limiter_with_every_species_solved_is_refused(mpi_tmp_path):
-    """closure "all" with fct: species limited one by one do not keep sum c (fig. 5.10: drift
-    0.029): refused before the run, naming the field and the closure to use."""
-    out = OutputDir.create(mpi_tmp_path / "all", comm=MPI.COMM_WORLD)
-    with pytest.raises(FemsegError, match="^numerics[.]limiter.*eliminate"):
-        hopper.run(mini(numerics={"limiter": "fct"}), out, comm=MPI.COMM_WORLD, quiet=True)
+@pytest.mark.parametrize("numerics", [{"scheme": "euler"}, {"closure": "eliminate"}],
+                         ids=["closure-all", "crank-nicolson"])
+def test_limiter_without_its_closure_and_scheme_is_refused(numerics, mpi_tmp_path):
+    """closure "all": species limited one by one do not keep sum c (fig. 5.10: drift 0.029);
+    Crank-Nicolson: the old-level outflow at the outlet exceeds m_i/dt (predictor -1.29).
+    Refused before the run, naming the field and what it needs; so is the discharge built
+    directly."""
+    out = OutputDir.create(mpi_tmp_path / "bad", comm=MPI.COMM_WORLD)
+    with pytest.raises(FemsegError, match="^numerics[.]limiter.*eliminate.*euler"):
+        hopper.run(mini(numerics={"limiter": "fct", **numerics}), out, comm=MPI.COMM_WORLD,
+                   quiet=True)
+    with pytest.raises(FemsegError, match="^numerics[.]limiter"):
+        hopper.check_limiter("fct", closure=numerics.get("closure", "all"),
+                             scheme=numerics.get("scheme", "cn"))
+
+
+def test_limited_step_is_nearer_the_high_order_one_than_upwinding(mpi_tmp_path, monkeypatch):
+    """The sharp state after 0.3 s: the limited mean-size profiles across the width (heights 20
+    and 40 mm) stay nearer the SUPG ones than the low-order (alpha = 0: pure discrete upwinding)
+    ones do. Measured max differences to SUPG, limited against low order: 4.0e-5 / 1.5e-4 and
+    6.9e-4 / 1.6e-3 mm. (From the mixed start the two agree to 1e-3 relative: the predictor is
+    locally uniform there, so the limiter allows no correction; README, Known limitations.)"""
+    path = mpi_tmp_path / "sharp.npz"
+    _sharp_state(path, 100.0)
+
+    def profiles(limiter: str, name: str) -> dict[str, np.ndarray]:
+        config = mini(initial={"state": "file", "file": str(path)},
+                      numerics={"limiter": limiter, "closure": "eliminate", "scheme": "euler"},
+                      run={"t_end": 0.3, "times": [0.0, 0.3]},
+                      outputs={"fields": False, "figures": False, "profiles": True})
+        _run(config, mpi_tmp_path / name)
+        data = np.genfromtxt(mpi_tmp_path / name / "profiles" / "width_t0.3.csv",
+                             delimiter=",", names=True)
+        return {h: data[f"abar_{h}"] for h in ("20", "40")}
+
+    supg, fct = profiles("none", "none"), profiles("fct", "fct")
+    monkeypatch.setattr(fc, "zalesak", lambda f, *args, **kwargs: np.zeros_like(f))
+    low = profiles("fct", "low")
+    for h in ("20", "40"):
+        ok = np.isfinite(supg[h]) & np.isfinite(fct[h]) & np.isfinite(low[h])
+        d_fct = np.abs(fct[h] - supg[h])[ok].max()
+        d_low = np.abs(low[h] - supg[h])[ok].max()
+        assert d_low > 1e-5 and d_fct < 0.6 * d_low, (h, d_fct, d_low)
 
 
 def test_bad_limiter_names_the_field(mpi_tmp_path):

@@ -29,10 +29,9 @@ surface reaches it (the switch to the converging section). The steps from ``h_la
 kink to the switch are backward Euler (:meth:`HopperDischarge.step_scheme`).
 ``numerics.limiter = "fct"`` flux-corrects every species step (FEM-FCT,
 :class:`femseg.flux_correction.SpeciesFct`: each species' volume exact, its local bounds kept by
-the correction; it needs ``closure = "eliminate"``, since species limited one by one do not keep
-sum c = 1). The bounds are not guaranteed for the eliminated species (1 - sum of the others) nor
-at the outlet under Crank–Nicolson (its old-level outflow weight: femseg.flux_correction): the
-run's own check measures them. Each rebuild
+the correction; it needs ``closure = "eliminate"`` and ``scheme = "euler"``:
+:func:`check_limiter`). The bound of the eliminated species (1 - sum of the others) is not
+guaranteed: the run's own check measures it. Each rebuild
 moves the species by P1 interpolation with their volumes restored
 (``numerics.restore_volume``; the defect before restoring is reported).
 
@@ -164,7 +163,7 @@ SCHEMA = Section(
         Field("limiter", str, default="none", choices=("none", "fct"),
               doc="the SUPG step as is, or every species flux-corrected after the Picard "
                   "sweeps (FEM-FCT, femseg.flux_correction.SpeciesFct; needs closure = "
-                  "eliminate)"),
+                  "eliminate and scheme = euler)"),
         Field("quadrature_degree", int, default=2, lo=1, hi=8),
         Field("min_angle", float, default=18.0, units="deg", lo=0.0, hi=60.0,
               doc="remesh when a corner angle falls below this"),
@@ -234,6 +233,23 @@ class DischargeModel:
     def mean_value(self) -> float:
         """Volume mean of the values in the feed (a_t of fig. 5.7 for a mixed start)."""
         return float(self.fractions @ self.values)
+
+
+def check_limiter(limiter: str, *, closure: str, scheme: str) -> None:
+    """The flux correction needs ``closure = "eliminate"`` and ``scheme = "euler"``.
+
+    Species limited one by one do not keep sum c = 1 (fig. 5.10 with closure "all": drift 0.029,
+    over the 1e-3 limit). Under Crank-Nicolson the old-level outflow at the outlet exceeds m_i/dt
+    (measured by review: dt (B_L)_i/m_i = -2.6 on the small hopper, the limiter's predictor at
+    -1.29), so the correction's bounds would rest on nothing; with backward Euler B_L = M_L/dt
+    at every node (femseg.flux_correction, "Guaranteed").
+    """
+    if limiter != "fct":
+        return
+    if closure != "eliminate" or scheme != "euler":
+        raise FemsegError("numerics.limiter", f"flux correction needs closure = \"eliminate\" and "
+                          f"scheme = \"euler\"; got closure = {closure!r}, scheme = {scheme!r}",
+                          "closure = \"eliminate\" and scheme = \"euler\" with fct, or none")
 
 
 def build_model(config: Mapping[str, Any]) -> DischargeModel:
@@ -371,6 +387,7 @@ class HopperDischarge:
                  comm: MPI.Comm = MPI.COMM_WORLD) -> None:
         if scheme not in ("cn", "euler"):
             raise FemsegError("numerics.scheme", f"got {scheme!r}", "cn, euler")
+        check_limiter(limiter, closure=closure, scheme=scheme)
         g = model.geometry
         if h_layer > 0.5 * g.delta:
             raise FemsegError("numerics.h_layer", f"got {h_layer / MM:g} mm",
@@ -1023,12 +1040,7 @@ def run(config: Mapping[str, Any], out: OutputDir, *, comm: MPI.Comm, quiet: boo
         _refuse_heights_above(p.run.heights, float(model.geometry.z_c(0.0)) / MM)
         if init.state == "file" and init.file is None:
             raise FemsegError("initial.file", "required for state = file", "a path")
-        if p.numerics.limiter == "fct" and p.numerics.closure != "eliminate":
-            # each species is limited on its own: the corrections do not sum to zero (fig. 5.10
-            # with closure "all": sum c drift 0.029, over the 1e-3 limit)
-            raise FemsegError("numerics.limiter", "flux correction needs closure = "
-                              "\"eliminate\" (sum c = 1 exact); got closure = "
-                              f"{p.numerics.closure!r}", "closure = \"eliminate\" with fct")
+        check_limiter(p.numerics.limiter, closure=p.numerics.closure, scheme=p.numerics.scheme)
         fill = None
         if p.fill is not None:
             if init.state == "file":

@@ -761,7 +761,8 @@ class LayerProblem:
             # sum c is not kept (measured: three species, closure all, 2.2e-2 after 20 steps)
             raise FemsegError("numerics.limiter", f"flux correction needs two species with "
                               f"the eliminated closure (got {self.n} species, closure "
-                              f"{numerics.closure!r})", "'none' for this mixture")
+                              f"{numerics.closure!r})",
+                              "closure = 'eliminate' with two species, or 'none'")
         nx, nz = numerics.nx, numerics.nz
         self.domain: Domain = rectangle_domain(comm, [[0.0, -1.0], [1.0, 0.0]], [nx, nz])
         dom = self.domain
@@ -1581,7 +1582,8 @@ def _setup_propagating(p: Params, model: ModulatedModel, comm: MPI.Comm) -> _Set
             "Lambda": problem.Lambda[0], "fronts": len(flux.fronts),
             "t_end_s": t_end_phys, "period_tilde": period}
     return _Setup(problem=problem, t_end=t_end_phys / ts, period=period, switches=switches,
-                  snapshots=[unit * s / ts for s in p.run.snapshots if unit * s <= t_end_phys],
+                  snapshots=[unit * s / ts for s in p.run.snapshots
+                             if unit * s <= t_end_phys * (1.0 + 1e-12)],
                   steady_phase=0, info=info)
 
 

@@ -39,9 +39,10 @@ The heap rises uniformly: in phase j by delta_j/2 per unit t~_j, i.e. by q_j t_j
 **Deposit ledger**: the layer bottom z~ = -1 carries the exchange term
 int (un+ c + un- c_bed) v ds with the facet *vertex* rule, so the volume of species i that a
 step moves across the bottom at node a is exactly dt w+_a (theta c_a + (1 - theta) c_a,old)
-(w+_a = int un+ phi_a ds): the ledger records it per node and step. Mapped to height (thickness
-= delta times the dimensionless volume per unit length) it is the stratified heap (MOVING.md
-sec. 4). Erosion (propagating model, un < 0) takes c_bed from the top of the node's deposit stack,
+(w+_a = int un+ phi_a ds; theta = 1, first order in dt, when the flux correction limits:
+``LayerProblem._outflow_theta``): the ledger records it per node and step. Mapped to height
+(thickness = delta times the dimensionless volume per unit length) it is the stratified heap
+(MOVING.md sec. 4). Erosion (propagating model, un < 0) takes c_bed from the top of the node's deposit stack,
 so every budget closes: fed = deposited - eroded + change held in the layer, to the linear
 solver's tolerance.
 

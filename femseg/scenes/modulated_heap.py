@@ -42,9 +42,9 @@ step moves across the bottom at node a is exactly dt w+_a (theta c_a + (1 - thet
 (w+_a = int un+ phi_a ds; theta = 1, first order in dt, when the flux correction limits:
 ``LayerProblem._outflow_theta``): the ledger records it per node and step. Mapped to height
 (thickness = delta times the dimensionless volume per unit length) it is the stratified heap
-(MOVING.md sec. 4). Erosion (propagating model, un < 0) takes c_bed from the top of the node's deposit stack,
-so every budget closes: fed = deposited - eroded + change held in the layer, to the linear
-solver's tolerance.
+(MOVING.md sec. 4). Erosion (propagating model, un < 0) takes c_bed from the top of the node's
+deposit stack, so every budget closes: fed = deposited - eroded + change held in the layer, to
+the linear solver's tolerance.
 
 Inputs. A ``[[phase]]`` is physical (``q``, ``t``; delta default 10 d_bar, D default eq. 5.5,
 D = C gamma_bar d_bar^2 with the layer-mean shear gamma_bar = k q/(2 delta^2) as in

@@ -16,7 +16,11 @@ from femseg.errors import FemsegError
 from femseg.flux_correction import fct_step, scipy_stencil, scipy_values, source_excess
 from femseg.scenes import modulated_heap as mh
 
-serial = pytest.mark.skipif(MPI.COMM_WORLD.size > 1, reason="serial scipy operators")
+serial = pytest.mark.skipif(
+    MPI.COMM_WORLD.size > 1,
+    reason="checks the limiter algebra on 1-D SciPy matrices held by one process (nothing is "
+           "distributed); the parallel path runs on every rank in "
+           "test_limited_steps_equal_on_all_ranks_and_serially")
 
 
 def _advection(N: int) -> tuple[sp.csr_matrix, sp.csr_matrix, np.ndarray]:
